@@ -1,0 +1,1 @@
+"""endonav.vessel_builder: arterial centerlines to patient vasculatures."""
