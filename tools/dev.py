@@ -34,7 +34,9 @@ def _python() -> Path:
 
 
 def _present_packages() -> list[Path]:
-    return [ROOT / "packages" / p for p in PACKAGES if (ROOT / "packages" / p / "pyproject.toml").exists()]
+    found = [ROOT / "packages" / p for p in PACKAGES]
+    # A package is installed once it has both a manifest and source code.
+    return [p for p in found if (p / "pyproject.toml").exists() and (p / "src").is_dir()]
 
 
 def _fingerprint(pkgs: list[Path]) -> str:
