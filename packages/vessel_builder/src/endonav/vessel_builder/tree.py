@@ -380,6 +380,29 @@ class VesselTree:
                        insertion_direction=self.insertion_direction @ a.T,
                        name=self.name if name is None else name)
 
+    def split_branch(self, name: str, index: int, names: tuple[str, str] | None = None,
+                     labels: tuple[str, str] | None = None) -> VesselTree:
+        """Cut branch ``name`` at its point ``index`` into two branches joined by a new node.
+
+        The first piece keeps points ``[0..index]``, the second ``[index..]``; children stay on
+        the second. Default names are ``name + "_a"`` / ``name + "_b"``; labels default to the
+        original's.
+        """
+        b = self.branch(name)
+        if not 0 < index < len(b.points) - 1:
+            raise TreeError(f"tree {self.name!r}, branch {name!r}: cannot split at point {index} "
+                            f"(needs 0 < index < {len(b.points) - 1})")
+        n_a, n_b = names or (f"{name}_a", f"{name}_b")
+        l_a, l_b = labels or (b.label, b.label)
+        new_node = len(self.nodes)
+        a = Branch(n_a, l_a, b.points[: index + 1], b.radii[: index + 1], b.start_node, new_node)
+        c = Branch(n_b, l_b, b.points[index:], b.radii[index:], new_node, b.end_node)
+        branches: list[Branch] = []
+        for other in self.branches:
+            branches.extend((a, c) if other.name == name else (other,))
+        return replace(self, branches=tuple(branches),
+                       nodes=np.vstack([self.nodes, b.points[index]]))
+
     def relabelled(self, labels: Mapping[str, str]) -> VesselTree:
         """A copy with the labels of the named branches replaced."""
         unknown = set(labels) - {b.name for b in self.branches}
