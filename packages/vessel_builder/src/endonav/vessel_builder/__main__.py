@@ -1,0 +1,7 @@
+"""``python -m endonav.vessel_builder`` is the ``vessel-builder`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
