@@ -58,6 +58,16 @@ def vascular_tree(seed=0, n_branches=30, total_mm=2000.0, spacing_mm=1.5):
     return VesselTree.from_rooted_polylines(recs, name=f"random{seed}")
 
 
+def winding_number(mesh, point):
+    """Solid angle of the closed surface seen from ``point`` over 4 pi (van Oosterom-Strackee)."""
+    a, b, c = (mesh.vertices[mesh.faces[:, k]] - point for k in range(3))
+    la, lb, lc = (np.linalg.norm(x, axis=1) for x in (a, b, c))
+    det = np.einsum("ij,ij->i", a, np.cross(b, c))
+    div = (la * lb * lc + np.einsum("ij,ij->i", a, b) * lc + np.einsum("ij,ij->i", b, c) * la
+           + np.einsum("ij,ij->i", c, a) * lb)
+    return float(2 * np.arctan2(det, div).sum() / (4 * np.pi))
+
+
 @pytest.mark.parametrize("segments", [8, 24, 48])
 def test_straight_tube_holds_pi_r2_l(segments):
     r, length = 5.0, 100.0
@@ -141,3 +151,25 @@ def test_bad_resolution_is_refused():
         lumen_mesh(tree, segments_per_circle=2)
     with pytest.raises(ValueError, match="max_edge_mm"):
         lumen_mesh(tree, max_edge_mm=0)
+
+
+def test_the_real_patient_meshes_watertight_as_one_body(steve_tree):
+    tree = steve_tree[0] if isinstance(steve_tree, tuple) else steve_tree
+    t0 = time.perf_counter()
+    mesh = lumen_mesh(tree)
+    elapsed = time.perf_counter() - t0
+    print(f"\nstEVE patient: {elapsed:.2f} s, {len(mesh.faces)} faces")
+    assert mesh.is_watertight and mesh.body_count == 1
+    # centerline points lie inside the lumen: winding number 1 (0 outside)
+    pts = np.concatenate([b.points[1:-1] for b in tree.branches])[::50]  # ends lie on caps
+    assert np.allclose([winding_number(mesh, p) for p in pts], 1.0, atol=1e-6)
+    assert winding_number(mesh, pts.max(0) + 50.0) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_densely_sampled_long_branch_stays_fast():
+    z = np.linspace(0.0, 1000.0, 2001)  # a point every 0.5 mm, gently winding
+    tube = VesselTree.tube(np.stack([20 * np.sin(z / 50), np.zeros_like(z), z], 1), 3.0)
+    t0 = time.perf_counter()
+    mesh = lumen_mesh(tube)
+    assert time.perf_counter() - t0 < 5.0
+    assert mesh.volume == pytest.approx(math.pi * 9 * tube.total_length, rel=0.01)

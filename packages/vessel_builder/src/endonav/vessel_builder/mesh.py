@@ -29,6 +29,8 @@ from .tree import TreeError, VesselTree
 
 # Bends sharper than this (degrees) are not mitred: the stretch 1/cos(bend/2) would blow up.
 MAX_MITRE_DEG = 60.0
+# Rings per lofted piece at most: the self-crossing check is quadratic in it.
+MAX_LOFT_RINGS = 64
 
 
 def _perpendicular(d: np.ndarray) -> np.ndarray:
@@ -126,14 +128,15 @@ def _loft(rings: list[np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
     return verts, np.concatenate([side, first, last])
 
 
-def _chunks(run: list[tuple[np.ndarray, np.ndarray, np.ndarray]], eps: float = 1e-6
-            ) -> list[tuple[str, list[np.ndarray]]]:
+def _chunks(run: list[tuple[np.ndarray, np.ndarray, np.ndarray]], eps: float = 1e-6,
+            max_rings: int = MAX_LOFT_RINGS) -> list[tuple[str, list[np.ndarray]]]:
     """Cut a run of rings into pieces that are each a valid solid on their own.
 
     A ``"loft"`` is a stretch of rings where every ring lies strictly ahead of every earlier
     ring's plane: its slices between consecutive rings are then disjoint, so the lofted tube
     cannot cross itself. Where two consecutive rings cross (the inner side of a bend tighter
     than the radius) the pair becomes a ``"hull"``, convex and valid however the rings lie.
+    A loft holds at most ``max_rings`` rings, which bounds the all-pairs check's cost.
     """
     pieces: list[tuple[str, list[np.ndarray]]] = []
     chunk = [0]
@@ -143,7 +146,8 @@ def _chunks(run: list[tuple[np.ndarray, np.ndarray, np.ndarray]], eps: float = 1
         normals = np.array([run[i][1] for i in chunk])
         ahead = np.einsum("knd,kd->kn", qj[None] - centres[:, None], normals)
         behind = np.concatenate([run[i][2] for i in chunk]) - cj
-        if ahead.min() > eps and (behind @ mj).max() < -eps:
+        if (len(chunk) < max_rings and ahead.min() > eps
+                and (behind @ mj).max() < -eps):
             chunk.append(j)
             continue
         if len(chunk) > 1:
@@ -212,6 +216,13 @@ def lumen_manifold(tree: VesselTree, segments_per_circle: int = 24, max_edge_mm:
     lumen = manifold3d.Manifold.batch_boolean(solids, manifold3d.OpType.Add)
     if lumen.status() != manifold3d.Error.NoError:
         raise TreeError(f"tree {tree.name!r}: manifold3d union failed ({lumen.status()})")
+    # Exactly coincident faces (the ring two pieces share) can leave zero-volume slivers as
+    # separate components of the union; they are no lumen, drop them.
+    parts = lumen.decompose()
+    if len(parts) > 1:
+        total = sum(abs(p.volume()) for p in parts)
+        parts = [p for p in parts if abs(p.volume()) > 1e-9 * total]
+        lumen = manifold3d.Manifold.compose(parts)
     return lumen
 
 
