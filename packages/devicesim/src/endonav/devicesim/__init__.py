@@ -1,0 +1,20 @@
+"""endonav.devicesim: Warp Cosserat-rod simulation of a guidewire inside a catheter inside a
+vasculature, batched over many environments (one patient each) on the GPU or the CPU."""
+
+from endonav.devicesim.devices import (
+    CATALOGUE,
+    GUIDEWIRE_0035,
+    MP_CATHETER_0441,
+    DeviceSpec,
+    TipArc,
+    device,
+)
+from endonav.devicesim.model import Control, Model, ModelBuilder, State
+from endonav.devicesim.solver import CONTROL_DT, SolverConfig, SolverCosseratDirect, reset_envs
+from endonav.devicesim.vessels import TubeSet, build_grid
+
+__all__ = [
+    "CATALOGUE", "CONTROL_DT", "GUIDEWIRE_0035", "MP_CATHETER_0441", "Control", "DeviceSpec",
+    "Model", "ModelBuilder", "SolverConfig", "SolverCosseratDirect", "State", "TipArc",
+    "TubeSet", "build_grid", "device", "reset_envs",
+]

@@ -1,0 +1,285 @@
+"""Warp kernels of the contacts: vessel-wall containment with Coulomb friction, and the
+coaxial coupling that keeps the guidewire inside the catheter's lumen.
+
+Both are position-based projections (Mueller et al. 2007, Macklin et al. 2014 for the
+friction): after the rod solve, every vertex and every segment midpoint whose distance to the
+wall is less than the device radius is moved back along the wall normal; the tangential motion
+of the substep is then cancelled up to mu times that correction (static friction) or reduced
+by it (kinetic friction).
+"""
+
+from __future__ import annotations
+
+import warp as wp
+from endonav.devicesim.rod_kernels import Devices, Layout
+
+DEEP_INSIDE = -1
+CONTACT_SKIN = wp.constant(0.02)  # mm: a vertex this close to the wall counts as touching
+
+
+@wp.struct
+class Walls:
+    """All vasculatures of a model, packed: tubes, grids and the env -> vasculature map."""
+
+    env_vasculature: wp.array(dtype=wp.int32)  # -1: no wall (free space)
+    tube_p0: wp.array(dtype=wp.vec3)
+    tube_p1: wp.array(dtype=wp.vec3)
+    tube_r0: wp.array(dtype=float)
+    tube_r1: wp.array(dtype=float)
+    tube_start: wp.array(dtype=wp.int32)  # per vasculature
+    tube_count: wp.array(dtype=wp.int32)
+    grid_origin: wp.array(dtype=wp.vec3)
+    grid_dims: wp.array(dtype=wp.vec3i)
+    grid_cell_size: wp.array(dtype=float)
+    grid_cell_start: wp.array(dtype=wp.int32)  # offset of the vasculature's cells
+    grid_item_start: wp.array(dtype=wp.int32)  # offset of the vasculature's items
+    cell_begin: wp.array(dtype=wp.int32)
+    cell_count: wp.array(dtype=wp.int32)
+    items: wp.array(dtype=wp.int32)
+    friction: float
+
+
+@wp.func
+def tube_distance(walls: Walls, k: int, p: wp.vec3):
+    """(outward normal, signed distance) of p to tube k, packed in a vec4."""
+    a = walls.tube_p0[k]
+    b = walls.tube_p1[k]
+    e = b - a
+    t = wp.clamp(wp.dot(p - a, e) / wp.max(wp.dot(e, e), 1.0e-12), 0.0, 1.0)
+    c = a + t * e
+    off = p - c
+    dist = wp.length(off)
+    nrm = wp.vec3(0.0)
+    if dist > 1.0e-9:
+        nrm = off / dist
+    else:
+        # on the axis: any direction normal to it
+        nrm = wp.normalize(wp.cross(e, wp.vec3(0.577, 0.577, 0.577)))
+    r = walls.tube_r0[k] + t * (walls.tube_r1[k] - walls.tube_r0[k])
+    return wp.vec4(nrm[0], nrm[1], nrm[2], dist - r)
+
+
+@wp.func
+def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
+    """Signed distance to the union of tubes of vasculature g, with the outward normal.
+    Returns sd = -1e9 when the point is known to be inside by more than the grid margin."""
+    origin = walls.grid_origin[g]
+    h = walls.grid_cell_size[g]
+    dims = walls.grid_dims[g]
+    rel = (p - origin) / h
+    ci = int(wp.floor(rel[0]))
+    cj = int(wp.floor(rel[1]))
+    ck = int(wp.floor(rel[2]))
+    best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
+    scan = True
+    if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
+        cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
+        count = walls.cell_count[cell]
+        if count == DEEP_INSIDE:
+            return wp.vec4(0.0, 0.0, 0.0, -1.0e9)
+        if count > 0:
+            scan = False
+            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
+            for m in range(count):
+                k = walls.tube_start[g] + walls.items[begin + m]
+                cand = tube_distance(walls, k, p)
+                if cand[3] < best[3]:
+                    best = cand
+    if scan:
+        # escaped or outside the grid: brute force over this vasculature's tubes
+        for m in range(walls.tube_count[g]):
+            cand = tube_distance(walls, walls.tube_start[g] + m, p)
+            if cand[3] < best[3]:
+                best = cand
+    return best
+
+
+@wp.func
+def device_of(layout: Layout, dev: Devices, local: int):
+    d = 0
+    for k in range(layout.n_devices):
+        if local >= dev.vertex_offset[k]:
+            d = k
+    return d
+
+
+@wp.kernel
+def contain_vertices(
+    layout: Layout,
+    dev: Devices,
+    walls: Walls,
+    fault: wp.array(dtype=wp.int32),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    contact_normal: wp.array(dtype=wp.vec3),
+):
+    """Keep every vertex inside the lumen (distance >= its radius), with Coulomb friction.
+    Records the wall normal of touching vertices (zero elsewhere) for the next rod solve."""
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    g = walls.env_vasculature[e]
+    if g < 0 or fault[e] != 0:
+        return
+    local = tid - e * layout.vertices_per_env
+    d = device_of(layout, dev, local)
+    if local - dev.vertex_offset[d] == dev.n_vertices[d] - 1:
+        return  # pinned at the insertion point
+    radius = dev.radius[d]
+    p = x[tid]
+    hit = wall_distance(walls, g, p, radius)
+    depth = hit[3] + radius
+    contact_normal[tid] = wp.vec3(0.0)
+    if depth > -CONTACT_SKIN:
+        contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
+    if depth > 0.0:
+        nrm = wp.vec3(hit[0], hit[1], hit[2])
+        p = p - depth * nrm
+        # Coulomb friction on this substep's tangential motion
+        disp = p - x_prev[tid]
+        tang = disp - wp.dot(disp, nrm) * nrm
+        tl = wp.length(tang)
+        limit = walls.friction * depth
+        if tl <= limit:
+            p = p - tang
+        else:
+            p = p - (limit / tl) * tang
+        x[tid] = p
+
+
+@wp.kernel
+def contain_midpoints(
+    layout: Layout,
+    dev: Devices,
+    walls: Walls,
+    fault: wp.array(dtype=wp.int32),
+    parity: int,
+    x: wp.array(dtype=wp.vec3),
+    contact_normal: wp.array(dtype=wp.vec3),
+):
+    """Keep segment midpoints inside too, so no segment cuts a bend or a carina.
+    Launched twice (even, odd segments) so that no two threads move the same vertex."""
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    g = walls.env_vasculature[e]
+    if g < 0 or fault[e] != 0:
+        return
+    local = tid - e * layout.vertices_per_env
+    d = device_of(layout, dev, local)
+    i = local - dev.vertex_offset[d]
+    n = dev.n_vertices[d]
+    if i >= n - 1 or (i % 2) != parity:
+        return
+    radius = dev.radius[d]
+    a = x[tid]
+    b = x[tid + 1]
+    hit = wall_distance(walls, g, 0.5 * (a + b), radius)
+    depth = hit[3] + radius
+    if depth > -CONTACT_SKIN:
+        nrm = wp.vec3(hit[0], hit[1], hit[2])
+        contact_normal[tid] = nrm
+        contact_normal[tid + 1] = nrm
+    if depth > 0.0:
+        nrm = wp.vec3(hit[0], hit[1], hit[2])
+        if i == n - 2:
+            x[tid] = a - 2.0 * depth * nrm  # b is pinned
+        else:
+            x[tid] = a - depth * nrm
+            x[tid + 1] = b - depth * nrm
+
+
+@wp.func
+def segment_at(u: wp.array(dtype=float), vb: int, n: int, uq: float):
+    """Index k of the segment [u_k, u_{k+1}] holding material coordinate uq (binary search)."""
+    lo = 0
+    hi = n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) / 2
+        if u[vb + mid] <= uq:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@wp.func
+def couple_point(
+    x: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=float),
+    pi: int,
+    w_p: float,
+    ob: int,
+    on: int,
+    u_other: float,
+    clearance: float,
+    other_pinned_last: int,
+):
+    """Pull point x[pi] and the other rod's nearby segment together until their distance is at
+    most the clearance. ob, on: vertex base and count of the other rod."""
+    k0 = segment_at(u, ob, on, u_other)
+    p = x[pi]
+    best_k = -1
+    best_t = 0.0
+    best_d = 1.0e30
+    for dk in range(3):
+        k = k0 - 1 + dk
+        if k >= 0 and k < on - 1:
+            a = x[ob + k]
+            b = x[ob + k + 1]
+            e = b - a
+            t = wp.clamp(wp.dot(p - a, e) / wp.max(wp.dot(e, e), 1.0e-12), 0.0, 1.0)
+            dd = wp.length(p - (a + t * e))
+            if dd < best_d:
+                best_d = dd
+                best_k = k
+                best_t = t
+    if best_k >= 0 and best_d > clearance:
+        a = x[ob + best_k]
+        b = x[ob + best_k + 1]
+        c = a + best_t * (b - a)
+        nrm = (p - c) / best_d
+        w_a = 1.0
+        w_b = 1.0
+        if best_k + 1 == on - 1 and other_pinned_last != 0:
+            w_b = 0.0
+        denom = w_p + (1.0 - best_t) * (1.0 - best_t) * w_a + best_t * best_t * w_b
+        if denom > 1.0e-12:
+            dlam = (best_d - clearance) / denom
+            x[pi] = p - (w_p * dlam) * nrm
+            x[ob + best_k] = a + ((1.0 - best_t) * w_a * dlam) * nrm
+            x[ob + best_k + 1] = b + (best_t * w_b * dlam) * nrm
+
+
+@wp.kernel
+def couple_coaxial(
+    layout: Layout,
+    dev: Devices,
+    fault: wp.array(dtype=wp.int32),
+    inner: int,
+    outer: int,
+    clearance: float,
+    inserted: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+):
+    """Wire (inner) inside the catheter (outer), one thread per environment (Gauss-Seidel).
+    Points are matched by their arc length from the insertion point, where both devices enter
+    on the same axis; only the lateral distance is constrained, so the wire slides freely."""
+    e = wp.tid()
+    if fault[e] != 0:
+        return
+    li = inserted[e * layout.n_devices + inner]
+    lo = inserted[e * layout.n_devices + outer]
+    ni = dev.n_vertices[inner]
+    no = dev.n_vertices[outer]
+    ib = e * layout.vertices_per_env + dev.vertex_offset[inner]
+    ob = e * layout.vertices_per_env + dev.vertex_offset[outer]
+    # inner-rod points inside the outer rod's span
+    for i in range(ni - 1):
+        s = li - u[ib + i]
+        if s < lo:
+            couple_point(x, u, ib + i, 1.0, ob, no, lo - s, clearance, 1)
+    # outer-rod points along the inner rod's span
+    for i in range(no - 1):
+        s = lo - u[ob + i]
+        if s < li:
+            couple_point(x, u, ob + i, 1.0, ib, ni, li - s, clearance, 1)

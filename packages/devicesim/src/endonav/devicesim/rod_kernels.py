@@ -1,0 +1,758 @@
+"""Warp kernels of the Cosserat rod: insertion and resampling, prediction, the direct XPBD solve.
+
+Discrete rod (Kugelstadt and Schoemer 2016, "Position and orientation based Cosserat rods"):
+vertices ``x_i`` (i = 0 at the distal tip, N-1 at the insertion point) and one quaternion
+``q_j`` per segment j = [x_j, x_{j+1}]. Its director d3 = q e3 q* points towards the tip.
+
+Constraints (XPBD, Macklin et al. 2016), per segment j:
+  stretch-shear  C_s = (x_j - x_{j+1}) / l_j - d3(q_j)              compliance 1 / (E A l_j)
+  bend-twist     C_b = sign * Im(q_j* q_{j+1}) - Im(r0_j)           compliance l_m / (4 K)
+with K = diag(EI, EI, GJ) in the material frame and r0_j the rest relative rotation from the
+tip's rest curvature. The Darboux vector is Omega = 2 Im(q_j* q_{j+1}) / l_m, so the energy
+1/2 l_m Omega^T K Omega is 1/2 C^T (4 K / l_m) C.
+
+Instead of Gauss-Seidel over single constraints, every iteration solves the whole rod's
+linearised system (J W J^T + alpha / dt^2) dlambda = -C - alpha lambda / dt^2 exactly: ordered
+by segment, the (stretch_j, bend_j) 6x6 blocks form a block-tridiagonal matrix, solved by the
+block Thomas algorithm in O(N) per rod (Deul, Kugelstadt, Weiler and Bender 2018, "Direct
+position-based solver for stiff rods"). One thread owns one rod; one launch covers all rods of
+all environments.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+MAX_TIP_ARCS = 4
+
+
+@wp.struct
+class Devices:
+    """Per-device constants (index d), shared by every environment."""
+
+    n_vertices: wp.array(dtype=wp.int32)
+    vertex_offset: wp.array(dtype=wp.int32)  # within one environment
+    segment_offset: wp.array(dtype=wp.int32)
+    radius: wp.array(dtype=float)
+    axial_stiffness: wp.array(dtype=float)  # E A
+    bending_stiffness: wp.array(dtype=float)  # E I
+    torsional_stiffness: wp.array(dtype=float)  # G J
+    mass_per_length: wp.array(dtype=float)  # rho A
+    inertia_per_length: wp.array(dtype=float)  # rho I (about d1, d2; 2 rho I about d3)
+    h_tip: wp.array(dtype=float)
+    h_shaft: wp.array(dtype=float)
+    ramp_length: wp.array(dtype=float)
+    min_inserted: wp.array(dtype=float)
+    max_inserted: wp.array(dtype=float)
+    arc_u0: wp.array(dtype=float)  # [d * MAX_TIP_ARCS + k]
+    arc_u1: wp.array(dtype=float)
+    arc_curvature: wp.array(dtype=float)
+    uniform_spacing: wp.array(dtype=wp.int32)  # 1: ignore the tip grading (validation rods)
+
+
+@wp.struct
+class Layout:
+    n_devices: int
+    vertices_per_env: int
+    segments_per_env: int
+
+
+@wp.struct
+class Params:
+    dt: float  # substep
+    damping: float  # 1/s, linear velocity ("blood")
+    angular_damping: float  # 1/s
+    gravity: wp.vec3
+    max_speed: float  # mm/s: faster than this is a fault
+    max_stretch: float  # segment length / rest length beyond this is a fault
+    contact_filter: float  # 0..1: how much a touching vertex is held along the wall normal
+
+
+# ---------------------------------------------------------------------------------------------
+# small algebra
+
+
+@wp.func
+def skew(a: wp.vec3):
+    return wp.mat33(0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0)
+
+
+@wp.func
+def d1_of(q: wp.quat):
+    return wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+
+
+@wp.func
+def d2_of(q: wp.quat):
+    return wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0))
+
+
+@wp.func
+def d3_of(q: wp.quat):
+    return wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
+
+
+@wp.func
+def block66(a: wp.mat33, b: wp.mat33, c: wp.mat33, d: wp.mat33):
+    """[[a, b], [c, d]] as a 6x6 matrix."""
+    m = wp.spatial_matrix()
+    for i in range(3):
+        for j in range(3):
+            m[i, j] = a[i, j]
+            m[i, j + 3] = b[i, j]
+            m[i + 3, j] = c[i, j]
+            m[i + 3, j + 3] = d[i, j]
+    return m
+
+
+@wp.func
+def sub33(m: wp.spatial_matrix, r: int, c: int):
+    return wp.mat33(m[r, c], m[r, c + 1], m[r, c + 2],
+                    m[r + 1, c], m[r + 1, c + 1], m[r + 1, c + 2],
+                    m[r + 2, c], m[r + 2, c + 1], m[r + 2, c + 2])
+
+
+@wp.func
+def inverse66(m: wp.spatial_matrix):
+    """Inverse of an SPD 6x6 matrix through its 3x3 Schur complement."""
+    p_inv = wp.inverse(sub33(m, 0, 0))
+    q = sub33(m, 0, 3)
+    r = sub33(m, 3, 0)
+    s_inv = wp.inverse(sub33(m, 3, 3) - r * p_inv * q)
+    pq = p_inv * q
+    rp = r * p_inv
+    return block66(p_inv + pq * s_inv * rp, -pq * s_inv, -s_inv * rp, s_inv)
+
+
+@wp.func
+def top3(v: wp.spatial_vector):
+    return wp.vec3(v[0], v[1], v[2])
+
+
+@wp.func
+def bottom3(v: wp.spatial_vector):
+    return wp.vec3(v[3], v[4], v[5])
+
+
+@wp.func
+def stack6(a: wp.vec3, b: wp.vec3):
+    return wp.spatial_vector(a[0], a[1], a[2], b[0], b[1], b[2])
+
+
+@wp.func
+def rotate_body(q: wp.quat, dtheta: wp.vec3):
+    """q composed with the body-frame rotation vector dtheta (exponential map)."""
+    angle = wp.length(dtheta)
+    if angle < 1.0e-12:
+        return q
+    return wp.normalize(q * wp.quat_from_axis_angle(dtheta / angle, angle))
+
+
+# ---------------------------------------------------------------------------------------------
+# device description: rest shape and vertex distribution
+
+
+@wp.func
+def tip_turning(dev: Devices, d: int, u: float):
+    """Integrated rest curvature (rad) from the distal tip to material coordinate u."""
+    k_total = 0.0
+    for k in range(MAX_TIP_ARCS):
+        i = d * MAX_TIP_ARCS + k
+        a = dev.arc_u0[i]
+        b = dev.arc_u1[i]
+        if b > a:
+            k_total += dev.arc_curvature[i] * wp.max(0.0, wp.min(u, b) - a)
+    return k_total
+
+
+@wp.func
+def rest_relative_rotation(dev: Devices, d: int, m_j: float, m_k: float):
+    """r0 = q_j* q_{j+1} at rest, between segment midpoints m_j (distal) and m_k."""
+    phi = tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j)
+    return wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), phi)
+
+
+@wp.func
+def spacing_phi(a: float, b: float, ramp: float, h_shaft: float, u: float):
+    """Phi(u) = int_0^u du / h(u), h = a + b u up to the ramp's end, h_shaft after."""
+    if b <= 1.0e-9:
+        return u / a
+    if u <= ramp:
+        return wp.log(1.0 + b * u / a) / b
+    return wp.log(1.0 + b * ramp / a) / b + (u - ramp) / h_shaft
+
+
+@wp.func
+def spacing_phi_inverse(a: float, b: float, ramp: float, h_shaft: float, phi: float):
+    if b <= 1.0e-9:
+        return phi * a
+    phi_ramp = wp.log(1.0 + b * ramp / a) / b
+    if phi <= phi_ramp:
+        return a * (wp.exp(b * phi) - 1.0) / b
+    return ramp + (phi - phi_ramp) * h_shaft
+
+
+@wp.func
+def spacing_for(dev: Devices, d: int, n: int, inserted: float):
+    """Spacing law (h_tip, slope, ramp, h_shaft) placing n vertices on the inserted length.
+
+    The spacing grows linearly from h_tip at the tip to h_shaft at ramp_length, then stays.
+    A long insertion scales every spacing up by the same factor; a short one lowers h_shaft
+    first (bisection), and only when even a uniform h_tip is too coarse does it go uniform."""
+    a = dev.h_tip[d]
+    ramp = dev.ramp_length[d]
+    hs = dev.h_shaft[d]
+    segs = float(n - 1)
+    if dev.uniform_spacing[d] != 0 or inserted <= segs * a:
+        h = inserted / segs
+        return wp.vec4(h, 0.0, ramp, h)
+    phi = spacing_phi(a, (hs - a) / ramp, ramp, hs, inserted)
+    if phi >= segs:
+        sc = phi / segs
+        return wp.vec4(a * sc, (hs - a) * sc / ramp, ramp, hs * sc)
+    lo = a
+    hi = hs
+    for _it in range(40):
+        mid = 0.5 * (lo + hi)
+        if spacing_phi(a, (mid - a) / ramp, ramp, mid, inserted) > segs:
+            lo = mid
+        else:
+            hi = mid
+    hs2 = 0.5 * (lo + hi)
+    # exact fit of the last little mismatch by a uniform scale
+    sc = spacing_phi(a, (hs2 - a) / ramp, ramp, hs2, inserted) / segs
+    return wp.vec4(a * sc, (hs2 - a) * sc / ramp, ramp, hs2 * sc)
+
+
+@wp.func
+def material_coordinate(law: wp.vec4, i: int, n: int, inserted: float):
+    """Material coordinate (mm from the tip) of vertex i of n under a spacing law."""
+    if i >= n - 1:
+        return inserted
+    phi = float(i)
+    return wp.min(spacing_phi_inverse(law[0], law[1], law[2], law[3], phi), inserted)
+
+
+@wp.func
+def vertex_mass(dev: Devices, d: int, u: wp.array(dtype=float), base: int, i: int, n: int):
+    length = 0.0
+    if i > 0:
+        length += 0.5 * (u[base + i] - u[base + i - 1])
+    if i < n - 1:
+        length += 0.5 * (u[base + i + 1] - u[base + i])
+    return dev.mass_per_length[d] * length
+
+
+# ---------------------------------------------------------------------------------------------
+# insertion, rotation and resampling (one thread per rod)
+
+
+@wp.func
+def hermite(p0: wp.vec3, p1: wp.vec3, m0: wp.vec3, m1: wp.vec3, t: float):
+    t2 = t * t
+    t3 = t2 * t
+    return ((2.0 * t3 - 3.0 * t2 + 1.0) * p0 + (t3 - 2.0 * t2 + t) * m0
+            + (-2.0 * t3 + 3.0 * t2) * p1 + (t3 - t2) * m1)
+
+
+@wp.func
+def vertex_tangent(q: wp.array(dtype=wp.quat), sbase: int, i: int, n: int):
+    """Unit tangent (towards the tip) at vertex i from the adjacent segments' d3."""
+    if i == 0:
+        return d3_of(q[sbase])
+    if i == n - 1:
+        return d3_of(q[sbase + n - 2])
+    return wp.normalize(d3_of(q[sbase + i - 1]) + d3_of(q[sbase + i]))
+
+
+@wp.func
+def nlerp(a: wp.quat, b: wp.quat, t: float):
+    s = 1.0
+    if wp.dot(a, b) < 0.0:
+        s = -1.0
+    return wp.normalize((1.0 - t) * a + (t * s) * b)
+
+
+@wp.kernel
+def advance_and_resample(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    insertion_point: wp.array(dtype=wp.vec3),
+    insertion_frame: wp.array(dtype=wp.quat),
+    translation_speed: wp.array(dtype=float),
+    rotation_speed: wp.array(dtype=float),
+    fault: wp.array(dtype=wp.int32),
+    inserted: wp.array(dtype=float),
+    rotation: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    w: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=float),
+    # out: resampled configuration
+    x_new: wp.array(dtype=wp.vec3),
+    v_new: wp.array(dtype=wp.vec3),
+    q_new: wp.array(dtype=wp.quat),
+    w_new: wp.array(dtype=wp.vec3),
+    u_new: wp.array(dtype=float),
+):
+    """Push/pull and twist the proximal end, then place the N vertices on the new inserted
+    length (densest at the tip), interpolating the current shape along the material."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if fault[e] != 0:
+        return
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    length_old = u[vb + n - 1]
+    length = wp.clamp(inserted[rod] + translation_speed[rod] * params.dt,
+                      dev.min_inserted[d], dev.max_inserted[d])
+    angle = rotation[rod] + rotation_speed[rod] * params.dt
+    inserted[rod] = length
+    rotation[rod] = angle
+    pin = insertion_point[e]
+    access = wp.quat_rotate(insertion_frame[e], wp.vec3(0.0, 0.0, 1.0))
+
+    # vertices
+    law = spacing_for(dev, d, n, length)
+    k = 0
+    for i in range(n):
+        ui = material_coordinate(law, i, n, length)
+        u_new[vb + i] = ui
+        if i == n - 1:
+            x_new[vb + i] = pin
+            v_new[vb + i] = wp.vec3(0.0)
+        elif ui >= length_old:
+            # material that was outside the patient, on the access axis
+            x_new[vb + i] = pin - (ui - length_old) * access
+            v_new[vb + i] = wp.vec3(0.0)
+        else:
+            while k < n - 2 and u[vb + k + 1] < ui:
+                k += 1
+            ua = u[vb + k]
+            ub = u[vb + k + 1]
+            t = wp.clamp((ui - ua) / wp.max(ub - ua, 1.0e-9), 0.0, 1.0)
+            xa = x[vb + k]
+            xb = x[vb + k + 1]
+            chord = wp.length(xb - xa)
+            ta = vertex_tangent(q, sb, k, n)
+            tb = vertex_tangent(q, sb, k + 1, n)
+            # going from vertex k to k+1 is going away from the tip: -tangent
+            x_new[vb + i] = hermite(xa, xb, -chord * ta, -chord * tb, t)
+            v_new[vb + i] = (1.0 - t) * v[vb + k] + t * v[vb + k + 1]
+    # segments: interpolate orientation between the old segment midpoints
+    k = 0
+    for j in range(n - 1):
+        mid = 0.5 * (u_new[vb + j] + u_new[vb + j + 1])
+        while k < n - 3 and 0.5 * (u[vb + k + 1] + u[vb + k + 2]) < mid:
+            k += 1
+        ma = 0.5 * (u[vb + k] + u[vb + k + 1])
+        mb = 0.5 * (u[vb + k + 1] + u[vb + k + 2])
+        t = wp.clamp((mid - ma) / wp.max(mb - ma, 1.0e-9), 0.0, 1.0)
+        if n - 2 == 0:
+            t = 0.0
+        kb = wp.min(k + 1, n - 2)
+        q_new[sb + j] = nlerp(q[sb + k], q[sb + kb], t)
+        w_new[sb + j] = (1.0 - t) * w[sb + k] + t * w[sb + kb]
+
+
+# ---------------------------------------------------------------------------------------------
+# prediction (one thread per vertex; the thread also owns segment i if there is one)
+
+
+@wp.kernel
+def predict(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    tip_force: wp.array(dtype=wp.vec3),
+    x_in: wp.array(dtype=wp.vec3),
+    v_in: wp.array(dtype=wp.vec3),
+    q_in: wp.array(dtype=wp.quat),
+    w_in: wp.array(dtype=wp.vec3),
+    u_in: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    x_prev: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    q_prev: wp.array(dtype=wp.quat),
+    u: wp.array(dtype=float),
+    lam: wp.array(dtype=wp.spatial_vectord),
+):
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    if fault[e] != 0:
+        return
+    local = tid - e * layout.vertices_per_env
+    d = 0
+    for k in range(layout.n_devices):
+        if local >= dev.vertex_offset[k]:
+            d = k
+    i = local - dev.vertex_offset[d]
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    u[tid] = u_in[tid]
+    xs = x_in[tid]
+    x_prev[tid] = xs
+    if i == n - 1:
+        x[tid] = xs  # the pinned proximal end (placed by advance_and_resample)
+    else:
+        # damp the old velocity, not the new impulse: the equilibrium must not depend on it
+        vel = v_in[tid] * wp.exp(-params.damping * params.dt) + params.dt * params.gravity
+        if i == 0:
+            vel += params.dt * tip_force[e * layout.n_devices + d] / vertex_mass(
+                dev, d, u_in, vb, i, n)
+        x[tid] = xs + params.dt * vel
+    if i < n - 1:
+        s = e * layout.segments_per_env + dev.segment_offset[d] + i
+        qs = q_in[s]
+        q_prev[s] = qs
+        lam[s] = wp.spatial_vectord()
+        om = w_in[s] * wp.exp(-params.angular_damping * params.dt)
+        q[s] = rotate_body(qs, params.dt * om)
+
+
+# ---------------------------------------------------------------------------------------------
+# the direct solve (one thread per rod), in double precision: the bending part of a long chain
+# has a condition number growing like (L / h)^4, beyond what float32 can carry.
+
+F64 = wp.float64
+D0 = wp.constant(wp.float64(0.0))
+D_HALF = wp.constant(wp.float64(0.5))
+D1 = wp.constant(wp.float64(1.0))
+D4 = wp.constant(wp.float64(4.0))
+
+
+@wp.func
+def skew_d(a: wp.vec3d):
+    return wp.mat33d(D0, -a[2], a[1], a[2], D0, -a[0], -a[1], a[0], D0)
+
+
+@wp.func
+def block66_d(a: wp.mat33d, b: wp.mat33d, c: wp.mat33d, d: wp.mat33d):
+    """[[a, b], [c, d]] as a 6x6 matrix."""
+    m = wp.spatial_matrixd()
+    for i in range(3):
+        for j in range(3):
+            m[i, j] = a[i, j]
+            m[i, j + 3] = b[i, j]
+            m[i + 3, j] = c[i, j]
+            m[i + 3, j + 3] = d[i, j]
+    return m
+
+
+@wp.func
+def sub33_d(m: wp.spatial_matrixd, r: int, c: int):
+    return wp.mat33d(m[r, c], m[r, c + 1], m[r, c + 2],
+                     m[r + 1, c], m[r + 1, c + 1], m[r + 1, c + 2],
+                     m[r + 2, c], m[r + 2, c + 1], m[r + 2, c + 2])
+
+
+@wp.func
+def inverse66_d(m: wp.spatial_matrixd):
+    """Inverse of an SPD 6x6 matrix through its 3x3 Schur complement."""
+    p_inv = wp.inverse(sub33_d(m, 0, 0))
+    q = sub33_d(m, 0, 3)
+    r = sub33_d(m, 3, 0)
+    s_inv = wp.inverse(sub33_d(m, 3, 3) - r * p_inv * q)
+    pq = p_inv * q
+    rp = r * p_inv
+    return block66_d(p_inv + pq * s_inv * rp, -(pq * s_inv), -(s_inv * rp), s_inv)
+
+
+@wp.func
+def top3_d(v: wp.spatial_vectord):
+    return wp.vec3d(v[0], v[1], v[2])
+
+
+@wp.func
+def bottom3_d(v: wp.spatial_vectord):
+    return wp.vec3d(v[3], v[4], v[5])
+
+
+@wp.func
+def stack6_d(a: wp.vec3d, b: wp.vec3d):
+    return wp.spatial_vectord(a[0], a[1], a[2], b[0], b[1], b[2])
+
+
+@wp.struct
+class BlockJacobian:
+    c_s: wp.vec3d  # stretch-shear violation
+    c_b: wp.vec3d  # bend-twist violation
+    js: wp.mat33d  # d C_s / d theta_j
+    ba: wp.mat33d  # d C_b / d theta_j
+    bb: wp.mat33d  # d C_b / d theta_{j+1}
+    inv_l: wp.float64
+    alpha_s: wp.float64  # compliance / dt^2
+    alpha_b: wp.vec3d
+
+
+@wp.func
+def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
+                   q: wp.array(dtype=wp.quat), u: wp.array(dtype=float), vb: int, sb: int,
+                   j: int, n: int, pin_q: wp.quat):
+    """Violations and Jacobians of block j. The last block bends against the clamp frame at
+    the insertion point (a ghost segment outside the patient, of zero length and infinite
+    inertia), so that the clamp sits at the proximal vertex itself."""
+    bj = BlockJacobian()
+    l_j = F64(u[vb + j + 1] - u[vb + j])
+    qj = wp.quatd(q[sb + j])
+    bj.inv_l = D1 / l_j
+    bj.c_s = (wp.vec3d(x[vb + j]) - wp.vec3d(x[vb + j + 1])) * bj.inv_l \
+        - wp.quat_rotate(qj, wp.vec3d(D0, D0, D1))
+    d1 = wp.quat_rotate(qj, wp.vec3d(D1, D0, D0))
+    d2 = wp.quat_rotate(qj, wp.vec3d(D0, D1, D0))
+    bj.js = wp.mat33d(d2[0], -d1[0], D0, d2[1], -d1[1], D0, d2[2], -d1[2], D0)
+    dt2 = F64(params.dt) * F64(params.dt)
+    bj.alpha_s = D1 / (F64(dev.axial_stiffness[d]) * l_j * dt2)
+    l_k = 0.0
+    q_k = pin_q
+    if j < n - 2:
+        l_k = u[vb + j + 2] - u[vb + j + 1]
+        q_k = q[sb + j + 1]
+    l_m = D_HALF * (l_j + F64(l_k))
+    r0 = wp.quatd(rest_relative_rotation(dev, d, u[vb + j] + 0.5 * float(l_j),
+                                         u[vb + j + 1] + 0.5 * l_k))
+    r = wp.quat_inverse(qj) * wp.quatd(q_k)
+    sgn = D1
+    if wp.dot(r, r0) < D0:
+        sgn = -D1
+    rv = wp.vec3d(r[0], r[1], r[2])
+    bj.c_b = sgn * rv - wp.vec3d(r0[0], r0[1], r0[2])
+    eye = wp.identity(n=3, dtype=wp.float64)
+    bj.ba = (-D_HALF * sgn) * (r[3] * eye - skew_d(rv))
+    bj.bb = (D_HALF * sgn) * (r[3] * eye + skew_d(rv))
+    ei = F64(dev.bending_stiffness[d])
+    gj = F64(dev.torsional_stiffness[d])
+    bj.alpha_b = wp.vec3d(l_m / (D4 * ei * dt2), l_m / (D4 * ei * dt2), l_m / (D4 * gj * dt2))
+    return bj
+
+
+@wp.func
+def inverse_inertia(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, j: int, n: int):
+    """Body-frame inverse rotational inertia of segment j (zero for the clamp frame)."""
+    if j >= n - 1:
+        return wp.mat33d()
+    inertia = F64(dev.inertia_per_length[d]) * F64(u[vb + j + 1] - u[vb + j])
+    return wp.mat33d(D1 / inertia, D0, D0, D0, D1 / inertia, D0, D0, D0, D_HALF / inertia)
+
+
+@wp.func
+def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
+                 contact_normal: wp.array(dtype=wp.vec3), beta: float):
+    """Inverse mass matrix of vertex i (zero for the pinned proximal one). With beta > 0 a
+    vertex touching the wall is held along the wall normal inside the rod solve (constraint
+    filtering, Baraff and Witkin 1998)."""
+    if i >= n - 1:
+        return wp.mat33d()
+    nrm = wp.vec3d(contact_normal[vb + i])
+    return (D1 / F64(vertex_mass(dev, d, u, vb, i, n))) * (
+        wp.identity(n=3, dtype=wp.float64) - F64(beta) * wp.outer(nrm, nrm))
+
+
+@wp.kernel
+def solve_rods(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    insertion_frame: wp.array(dtype=wp.quat),
+    rotation: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    lam: wp.array(dtype=wp.spatial_vectord),
+    contact_normal: wp.array(dtype=wp.vec3),
+    scratch_g: wp.array(dtype=wp.spatial_matrixd),
+    scratch_y: wp.array(dtype=wp.spatial_vectord),
+):
+    """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
+    (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if fault[e] != 0:
+        return
+    n = dev.n_vertices[d]
+    ns = n - 1
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    beta = params.contact_filter
+    eye = wp.identity(n=3, dtype=wp.float64)
+    zero3 = wp.mat33d()
+    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
+
+    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q)
+    nxt = cur
+    g_prev = wp.spatial_matrixd()
+    y_prev = wp.spatial_vectord()
+    u_prev = wp.spatial_matrixd()  # U_{j-1}
+    for j in range(ns):
+        wt_j = inverse_inertia(dev, d, u, vb, j, n)
+        wt_k = inverse_inertia(dev, d, u, vb, j + 1, n)
+        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta)
+        w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta)
+        ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
+            + cur.js * wt_j * wp.transpose(cur.js)
+        sbm = cur.js * wt_j * wp.transpose(cur.ba)
+        bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
+            + wp.diag(cur.alpha_b)
+        a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
+        lam_j = lam[sb + j]
+        b_j = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
+                       -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
+        u_j = wp.spatial_matrixd()
+        if j + 1 < ns:
+            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q)
+            ul = (-cur.inv_l * nxt.inv_l) * w_k
+            ll = cur.bb * wt_k * wp.transpose(nxt.js)
+            lr = cur.bb * wt_k * wp.transpose(nxt.ba)
+            u_j = block66_d(ul, zero3, ll, lr)
+        dmat = a_jj
+        rhs = b_j
+        if j > 0:
+            dmat = a_jj - wp.transpose(u_prev) * g_prev
+            rhs = b_j - wp.transpose(u_prev) * y_prev
+        dinv = inverse66_d(dmat)
+        y_j = dinv * rhs
+        g_j = dinv * u_j
+        scratch_g[sb + j] = g_j
+        scratch_y[sb + j] = y_j
+        g_prev = g_j
+        y_prev = y_j
+        u_prev = u_j
+        if j + 1 < ns:
+            cur = nxt
+    # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
+    dl_next = scratch_y[sb + ns - 1]
+    for jj in range(ns - 1):
+        j = ns - 2 - jj
+        dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
+        scratch_y[sb + j] = dl
+        dl_next = dl
+    # apply the update; Jacobians of block j are taken before q_j moves
+    bb_prev = wp.mat33d()
+    dlb_prev = wp.vec3d()
+    dls_prev = wp.vec3d()
+    inv_l_prev = D0
+    for j in range(ns):
+        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q)
+        dl = scratch_y[sb + j]
+        lam[sb + j] = lam[sb + j] + dl
+        dls = top3_d(dl)
+        dlb = bottom3_d(dl)
+        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta)
+        x[vb + j] = x[vb + j] + wp.vec3(w_j * (bj.inv_l * dls - inv_l_prev * dls_prev))
+        wt_j = inverse_inertia(dev, d, u, vb, j, n)
+        dth = wt_j * (wp.transpose(bj.js) * dls + wp.transpose(bj.ba) * dlb
+                      + wp.transpose(bb_prev) * dlb_prev)
+        q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))
+        bb_prev = bj.bb
+        dlb_prev = dlb
+        dls_prev = dls
+        inv_l_prev = bj.inv_l
+    # the proximal vertex is pinned (inverse mass 0): nothing to apply there
+
+
+# ---------------------------------------------------------------------------------------------
+# velocities and faults (one thread per vertex)
+
+
+@wp.kernel
+def update_velocities(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    x: wp.array(dtype=wp.vec3),
+    x_prev: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    q_prev: wp.array(dtype=wp.quat),
+    u: wp.array(dtype=float),
+    v: wp.array(dtype=wp.vec3),
+    w: wp.array(dtype=wp.vec3),
+    fault: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    if fault[e] != 0:
+        return
+    local = tid - e * layout.vertices_per_env
+    d = 0
+    for k in range(layout.n_devices):
+        if local >= dev.vertex_offset[k]:
+            d = k
+    i = local - dev.vertex_offset[d]
+    n = dev.n_vertices[d]
+    vel = (x[tid] - x_prev[tid]) / params.dt
+    v[tid] = vel
+    bad = not (wp.isfinite(vel) and wp.length(vel) < params.max_speed)
+    if i < n - 1:
+        s = e * layout.segments_per_env + dev.segment_offset[d] + i
+        r = wp.quat_inverse(q_prev[s]) * q[s]
+        sgn = 1.0
+        if r[3] < 0.0:
+            sgn = -1.0
+        w[s] = (2.0 * sgn / params.dt) * wp.vec3(r[0], r[1], r[2])
+        rest = u[tid + 1] - u[tid]
+        stretch = wp.length(x[tid + 1] - x[tid]) / rest
+        if not (wp.isfinite(q[s]) and stretch < params.max_stretch):
+            bad = True
+    if bad:
+        fault[e] = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# reset (one thread per rod): straight along the access axis, then the rest shape of the tip
+
+
+@wp.kernel
+def reset_rods(
+    layout: Layout,
+    dev: Devices,
+    mask: wp.array(dtype=wp.int32),
+    length: wp.array(dtype=float),
+    insertion_point: wp.array(dtype=wp.vec3),
+    insertion_frame: wp.array(dtype=wp.quat),
+    inserted: wp.array(dtype=float),
+    rotation: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    w: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=float),
+    fault: wp.array(dtype=wp.int32),
+):
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if mask[e] == 0:
+        return
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    ell = wp.clamp(length[rod], dev.min_inserted[d], dev.max_inserted[d])
+    inserted[rod] = ell
+    rotation[rod] = 0.0
+    law = spacing_for(dev, d, n, ell)
+    for i in range(n):
+        u[vb + i] = material_coordinate(law, i, n, ell)
+        v[vb + i] = wp.vec3(0.0)
+    # integrate the rest shape from the pinned proximal end towards the tip
+    qk = insertion_frame[e]
+    x[vb + n - 1] = insertion_point[e]
+    for jj in range(n - 1):
+        j = n - 2 - jj
+        l_j = u[vb + j + 1] - u[vb + j]
+        l_k = 0.0
+        if j < n - 2:
+            l_k = u[vb + j + 2] - u[vb + j + 1]
+        r0 = rest_relative_rotation(dev, d, u[vb + j] + 0.5 * l_j, u[vb + j + 1] + 0.5 * l_k)
+        qk = qk * wp.quat_inverse(r0)
+        q[sb + j] = qk
+        w[sb + j] = wp.vec3(0.0)
+        x[vb + j] = x[vb + j + 1] + (u[vb + j + 1] - u[vb + j]) * d3_of(qk)
+    if d == 0:
+        fault[e] = 0
