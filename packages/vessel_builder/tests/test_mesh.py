@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -134,15 +133,12 @@ def test_resolution_is_the_callers():
     assert fine.edges_unique_length.max() < coarse.edges_unique_length.max()
 
 
-def test_a_dataset_sized_patient_meshes_in_well_under_ten_seconds():
+def test_a_dataset_sized_patient_meshes_watertight():
+    # meshing speed is measured by tools/bench/dataset_build.py, not here
     tree = vascular_tree()
     assert 1900 < tree.total_length < 2100 and len(tree.branches) == 30
-    t0 = time.perf_counter()
     mesh = lumen_mesh(tree)
-    elapsed = time.perf_counter() - t0
-    print(f"\n30 branches, {tree.total_length:.0f} mm: {elapsed:.2f} s, {len(mesh.faces)} faces")
-    assert mesh.is_watertight
-    assert elapsed < 5.0
+    assert mesh.is_watertight and mesh.volume > 0
 
 
 def test_bad_resolution_is_refused():
@@ -154,11 +150,8 @@ def test_bad_resolution_is_refused():
 
 
 def test_the_real_patient_meshes_watertight_as_one_body(steve_tree):
-    tree = steve_tree[0] if isinstance(steve_tree, tuple) else steve_tree
-    t0 = time.perf_counter()
+    tree, _ = steve_tree
     mesh = lumen_mesh(tree)
-    elapsed = time.perf_counter() - t0
-    print(f"\nstEVE patient: {elapsed:.2f} s, {len(mesh.faces)} faces")
     assert mesh.is_watertight and mesh.body_count == 1
     # centerline points lie inside the lumen: winding number 1 (0 outside)
     pts = np.concatenate([b.points[1:-1] for b in tree.branches])[::50]  # ends lie on caps
@@ -166,10 +159,8 @@ def test_the_real_patient_meshes_watertight_as_one_body(steve_tree):
     assert winding_number(mesh, pts.max(0) + 50.0) == pytest.approx(0.0, abs=1e-6)
 
 
-def test_a_densely_sampled_long_branch_stays_fast():
+def test_a_densely_sampled_long_branch_keeps_its_volume():
     z = np.linspace(0.0, 1000.0, 2001)  # a point every 0.5 mm, gently winding
     tube = VesselTree.tube(np.stack([20 * np.sin(z / 50), np.zeros_like(z), z], 1), 3.0)
-    t0 = time.perf_counter()
     mesh = lumen_mesh(tube)
-    assert time.perf_counter() - t0 < 5.0
     assert mesh.volume == pytest.approx(math.pi * 9 * tube.total_length, rel=0.01)

@@ -66,7 +66,7 @@ def test_a_patient_without_mesh_or_regions_reads_back_without_them(tmp_path, tre
 def test_the_real_patient_round_trips_with_its_regions(tmp_path, steve_tree):
     from endonav.vessel_builder.regions import task_regions
 
-    real = steve_tree[0] if isinstance(steve_tree, tuple) else steve_tree
+    real, _ = steve_tree
     regions = task_regions(real)
     back = read_patient(write_patient(tmp_path / "real.usdc", real, regions=regions))
     assert back.tree.same_as(real)
