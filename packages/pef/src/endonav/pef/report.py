@@ -1,0 +1,216 @@
+"""The paper's tables and figures from the evaluations of an experiment's methods.
+
+Tables (Markdown and LaTeX): one per metric, rows = tasks (then their mean, as the paper's
+"mean SR"), columns = methods, cells "mean ± std", the best per row in bold (SR and PR: highest,
+PT: lowest); then two-sided Student t-tests between the compared methods, per task and metric.
+Figures (PNG, matplotlib Agg): SR per task per method, and each method's evaluation SR against
+environment steps for every node of its pyramid. Every report records the config, the code
+version (git describe) and the device."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from .evaluation import compare, success_indicators
+from .experiment import Experiment
+from .node import NodeStore
+from .provenance import code_version
+
+METRICS = (("sr", "SR (%)", "max"), ("pt", "PT (s)", "min"), ("pr", "PR (%)", "max"))
+
+
+def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
+    if mean is None or (isinstance(mean, float) and math.isnan(mean)):
+        return "–"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}" if std is not None else f"{mean:.{digits}f}"
+
+
+def best_columns(values: Sequence[float | None], better: str) -> set[int]:
+    """Indices of the best value(s) of a row (ties all bold); None values never win."""
+    vals = [(i, v) for i, v in enumerate(values) if v is not None and not math.isnan(v)]
+    if not vals:
+        return set()
+    target = (max if better == "max" else min)(v for _, v in vals)
+    return {i for i, v in vals if abs(v - target) <= 1e-9}
+
+
+def metric_table(evals: dict[str, dict], tasks: Sequence[str], metric: str, better: str
+                 ) -> tuple[list[str], list[list[str]], list[set[int]]]:
+    """(header, rows of cell texts, bold column indices per row) for one metric."""
+    methods = list(evals)
+    header = ["Task", *[evals[m].get("label", m) for m in methods]]
+    rows, bold = [], []
+    for t in tasks:
+        cells = [evals[m]["metrics"].get(t, {}) for m in methods]
+        means = [c.get(metric) for c in cells]
+        rows.append([t, *[_fmt(c.get(metric), c.get(f"{metric}_std")) for c in cells]])
+        bold.append(best_columns(means, better))
+    # extra success measures (e.g. A2L lower / upper branch) as SR rows
+    if metric == "sr":
+        for t in tasks:
+            names = sorted({k for m in methods for k in evals[m]["metrics"].get(t, {}).get(
+                "extra_sr", {})})
+            for name in names:
+                means = [evals[m]["metrics"].get(t, {}).get("extra_sr", {}).get(name)
+                         for m in methods]
+                rows.append([f"{t} ({name.replace('_', ' ')})",
+                             *[_fmt(v, None) for v in means]])
+                bold.append(best_columns(means, better))
+    means = []
+    for m in methods:
+        vals = [evals[m]["metrics"].get(t, {}).get(metric) for t in tasks]
+        vals = [v for v in vals if v is not None]
+        means.append(float(np.mean(vals)) if vals else None)
+    rows.append(["Mean", *[_fmt(v, None) for v in means]])
+    bold.append(best_columns(means, better))
+    return header, rows, bold
+
+
+def markdown_table(header: list[str], rows: list[list[str]], bold: list[set[int]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r, b in zip(rows, bold, strict=True):
+        cells = [r[0], *[f"**{c}**" if i in b else c for i, c in enumerate(r[1:])]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _tex(s: str) -> str:
+    return (s.replace("\\", r"\textbackslash{}").replace("_", r"\_").replace("%", r"\%")
+            .replace("&", r"\&").replace("#", r"\#").replace("±", r"$\pm$")
+            .replace("–", "--"))
+
+
+def latex_table(header: list[str], rows: list[list[str]], bold: list[set[int]],
+                caption: str) -> str:
+    cols = "l" + "c" * (len(header) - 1)
+    out = [r"\begin{table}[tb]", r"\centering", rf"\caption{{{_tex(caption)}}}",
+           rf"\begin{{tabular}}{{{cols}}}", r"\hline",
+           " & ".join(_tex(h) for h in header) + r" \\", r"\hline"]
+    for r, b in zip(rows, bold, strict=True):
+        cells = [_tex(r[0]), *[rf"\textbf{{{_tex(c)}}}" if i in b else _tex(c)
+                               for i, c in enumerate(r[1:])]]
+        out.append(" & ".join(cells) + r" \\")
+    out += [r"\hline", r"\end{tabular}", r"\end{table}"]
+    return "\n".join(out)
+
+
+def t_test_rows(evals: dict[str, dict], tasks: Sequence[str], pairs: Sequence[Sequence[str]]
+                ) -> tuple[list[str], list[list[str]]]:
+    header = ["Comparison", "Task", "SR p", "PT p", "PR p"]
+    rows = []
+    for a, b in pairs:
+        if a not in evals or b not in evals:
+            continue
+        for t in tasks:
+            ea, eb = evals[a]["episodes"].get(t, []), evals[b]["episodes"].get(t, [])
+            c = compare(ea, eb)
+            rows.append([f"{a} vs {b}", t, *[_p(c[k]) for k in ("sr", "pt", "pr")]])
+    return header, rows
+
+
+def _p(res: dict) -> str:
+    p = res["p"]
+    return "–" if math.isnan(p) else f"{p:.3g}{'*' if res['significant'] else ''}"
+
+
+def build_report(exp: Experiment, root: str | Path, evals: dict[str, dict]) -> dict[str, Path]:
+    """Write report.md, report.tex, figures/*.png and provenance.json under <root>/report."""
+    root = Path(root)
+    out = root / "report"
+    (out / "figures").mkdir(parents=True, exist_ok=True)
+    if not evals:
+        raise ValueError(f"{root}: no evaluations yet; run `pef evaluate` first")
+    tasks = list(next(iter(evals.values()))["metrics"])
+    pairs = exp.report.get("compare") or [[list(evals)[0], m] for m in list(evals)[1:]]
+    devices = sorted({e["device"] for e in evals.values()})
+    prov = {"experiment": exp.name, "config": exp.path, "code_version": code_version(),
+            "evaluated_on": devices, "evaluation": exp.evaluation,
+            "created": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "methods": {m: {"node": e["node"], "code_version": e["code_version"]}
+                        for m, e in evals.items()}}
+    md = [f"# {exp.name}: results", "",
+          f"Config `{exp.path}`, code `{prov['code_version']}`, evaluated on "
+          f"{', '.join(devices)}; {exp.evaluation['episodes']} episodes per task "
+          f"(split `{exp.evaluation['split']}`). Best per row in bold.", ""]
+    tex = [f"% {exp.name}: code {prov['code_version']}, device {', '.join(devices)}"]
+    for metric, title, better in METRICS:
+        header, rows, bold = metric_table(evals, tasks, metric, better)
+        md += [f"## {title}", "", markdown_table(header, rows, bold), ""]
+        tex += [latex_table(header, rows, bold, f"{exp.name}: {title}"), ""]
+    header, rows = t_test_rows(evals, tasks, pairs)
+    if rows:
+        md += ["## Two-sided Student t-tests (p; * p < 0.05)", "",
+               markdown_table(header, rows, [set()] * len(rows)), ""]
+        tex += [latex_table(header, rows, [set()] * len(rows), f"{exp.name}: t-tests"), ""]
+    figures = {"sr_per_task": out / "figures" / "sr_per_task.png",
+               "training_curves": out / "figures" / "training_curves.png"}
+    plot_sr_per_task(evals, tasks, figures["sr_per_task"])
+    plot_training_curves(exp, root, figures["training_curves"])
+    md += ["## Figures", "", "![SR per task](figures/sr_per_task.png)", "",
+           "![Training curves](figures/training_curves.png)", "",
+           "## Config", "", "```toml", exp.source.strip(), "```", ""]
+    paths = {"markdown": out / "report.md", "latex": out / "report.tex",
+             "provenance": out / "provenance.json", **figures}
+    paths["markdown"].write_text("\n".join(md))
+    paths["latex"].write_text("\n".join(tex))
+    paths["provenance"].write_text(json.dumps(prov, indent=1))
+    return paths
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_sr_per_task(evals: dict[str, dict], tasks: Sequence[str], path: Path) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(1.2 + 1.1 * len(tasks), 3.2))
+    width = 0.8 / max(len(evals), 1)
+    x = np.arange(len(tasks))
+    for k, (m, e) in enumerate(evals.items()):
+        sr = [success_indicators(e["episodes"].get(t, [])).mean() if e["episodes"].get(t)
+              else 0.0 for t in tasks]
+        ax.bar(x + (k - (len(evals) - 1) / 2) * width, sr, width, label=e.get("label", m))
+    ax.set_xticks(x, tasks)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_training_curves(exp: Experiment, root: Path, path: Path) -> None:
+    plt = _plt()
+    store = NodeStore(root)
+    methods = [m.name for m in exp.methods]
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.2 * len(methods), 2.8), squeeze=False)
+    colors = plt.get_cmap("viridis")
+    for ax, m in zip(axes[0], methods, strict=True):
+        nodes = [n for n in exp.plan() if n.method == m]
+        top = max(n.layer for n in nodes) or 1
+        for n in nodes:
+            f = store.path(n.hash) / "eval_log.json"
+            if not f.is_file():
+                continue
+            log = json.loads(f.read_text())
+            ax.plot([r["env_steps"] for r in log], [r["sr"] for r in log], marker=".",
+                    color=colors(n.layer / top), alpha=0.4 if n.layer == 0 else 0.9,
+                    lw=1 if n.layer == 0 else 2)
+        ax.set_title(m, fontsize=9)
+        ax.set_xlabel("environment steps")
+        ax.set_ylabel("eval SR (%)")
+        ax.set_ylim(-2, 102)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
