@@ -8,6 +8,7 @@ of the substep is then cancelled up to mu times that correction (static friction
 by it (kinetic friction).
 """
 
+# ruff: noqa: UP018  (int(0) / float(0.0) declare mutable Warp variables)
 from __future__ import annotations
 
 import warp as wp
@@ -96,7 +97,7 @@ def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
 
 @wp.func
 def device_of(layout: Layout, dev: Devices, local: int):
-    d = 0
+    d = int(0)
     for k in range(layout.n_devices):
         if local >= dev.vertex_offset[k]:
             d = k
@@ -190,7 +191,7 @@ def contain_midpoints(
 @wp.func
 def segment_at(u: wp.array(dtype=float), vb: int, n: int, uq: float):
     """Index k of the segment [u_k, u_{k+1}] holding material coordinate uq (binary search)."""
-    lo = 0
+    lo = int(0)
     hi = n - 1
     while hi - lo > 1:
         mid = (lo + hi) / 2
@@ -217,9 +218,9 @@ def couple_point(
     most the clearance. ob, on: vertex base and count of the other rod."""
     k0 = segment_at(u, ob, on, u_other)
     p = x[pi]
-    best_k = -1
-    best_t = 0.0
-    best_d = 1.0e30
+    best_k = int(-1)
+    best_t = float(0.0)
+    best_d = float(1.0e30)
     for dk in range(3):
         k = k0 - 1 + dk
         if k >= 0 and k < on - 1:

@@ -19,6 +19,7 @@ position-based solver for stiff rods"). One thread owns one rod; one launch cove
 all environments.
 """
 
+# ruff: noqa: UP018  (int(0) / float(0.0) declare mutable Warp variables)
 from __future__ import annotations
 
 import warp as wp
@@ -155,7 +156,7 @@ def rotate_body(q: wp.quat, dtheta: wp.vec3):
 @wp.func
 def tip_turning(dev: Devices, d: int, u: float):
     """Integrated rest curvature (rad) from the distal tip to material coordinate u."""
-    k_total = 0.0
+    k_total = float(0.0)
     for k in range(MAX_TIP_ARCS):
         i = d * MAX_TIP_ARCS + k
         a = dev.arc_u0[i]
@@ -235,7 +236,7 @@ def material_coordinate(law: wp.vec4, i: int, n: int, inserted: float):
 
 @wp.func
 def vertex_mass(dev: Devices, d: int, u: wp.array(dtype=float), base: int, i: int, n: int):
-    length = 0.0
+    length = float(0.0)
     if i > 0:
         length += 0.5 * (u[base + i] - u[base + i - 1])
     if i < n - 1:
@@ -318,7 +319,7 @@ def advance_and_resample(
 
     # vertices
     law = spacing_for(dev, d, n, length)
-    k = 0
+    k = int(0)
     for i in range(n):
         ui = material_coordinate(law, i, n, length)
         u_new[vb + i] = ui
@@ -344,7 +345,7 @@ def advance_and_resample(
             x_new[vb + i] = hermite(xa, xb, -chord * ta, -chord * tb, t)
             v_new[vb + i] = (1.0 - t) * v[vb + k] + t * v[vb + k + 1]
     # segments: interpolate orientation between the old segment midpoints
-    k = 0
+    k = int(0)
     for j in range(n - 1):
         mid = 0.5 * (u_new[vb + j] + u_new[vb + j + 1])
         while k < n - 3 and 0.5 * (u[vb + k + 1] + u[vb + k + 2]) < mid:
@@ -387,7 +388,7 @@ def predict(
     if fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
-    d = 0
+    d = int(0)
     for k in range(layout.n_devices):
         if local >= dev.vertex_offset[k]:
             d = k
@@ -508,7 +509,7 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
     bj.js = wp.mat33d(d2[0], -d1[0], D0, d2[1], -d1[1], D0, d2[2], -d1[2], D0)
     dt2 = F64(params.dt) * F64(params.dt)
     bj.alpha_s = D1 / (F64(dev.axial_stiffness[d]) * l_j * dt2)
-    l_k = 0.0
+    l_k = float(0.0)
     q_k = pin_q
     if j < n - 2:
         l_k = u[vb + j + 2] - u[vb + j + 1]
@@ -680,7 +681,7 @@ def update_velocities(
     if fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
-    d = 0
+    d = int(0)
     for k in range(layout.n_devices):
         if local >= dev.vertex_offset[k]:
             d = k
@@ -705,7 +706,7 @@ def update_velocities(
 
 
 # ---------------------------------------------------------------------------------------------
-# reset (one thread per rod): straight along the access axis, then the rest shape of the tip
+# reset (one thread per rod): straight along the access axis
 
 
 @wp.kernel
@@ -740,17 +741,12 @@ def reset_rods(
     for i in range(n):
         u[vb + i] = material_coordinate(law, i, n, ell)
         v[vb + i] = wp.vec3(0.0)
-    # integrate the rest shape from the pinned proximal end towards the tip
+    # straight along the access axis: the tip relaxes to its rest shape inside the lumen
+    # (placing the curved rest shape directly could put it through the wall)
     qk = insertion_frame[e]
     x[vb + n - 1] = insertion_point[e]
     for jj in range(n - 1):
         j = n - 2 - jj
-        l_j = u[vb + j + 1] - u[vb + j]
-        l_k = 0.0
-        if j < n - 2:
-            l_k = u[vb + j + 2] - u[vb + j + 1]
-        r0 = rest_relative_rotation(dev, d, u[vb + j] + 0.5 * l_j, u[vb + j + 1] + 0.5 * l_k)
-        qk = qk * wp.quat_inverse(r0)
         q[sb + j] = qk
         w[sb + j] = wp.vec3(0.0)
         x[vb + j] = x[vb + j + 1] + (u[vb + j + 1] - u[vb + j]) * d3_of(qk)

@@ -145,7 +145,7 @@ class SolverCosseratDirect:
 
 def reset_envs(model: Model, state: State, envs=None, inserted_length=None) -> None:
     """Put the chosen environments (all if None) back to the start: devices straight along
-    the access axis with their tip's rest shape, inserted by ``inserted_length`` (per device,
+    the access axis (tips relax to their rest shape in the first steps), inserted by ``inserted_length`` (per device,
     mm; the model's defaults if None). Other environments are untouched."""
     e = model.n_envs
     mask = np.zeros(e, dtype=np.int32)
