@@ -821,7 +821,9 @@ def build_body(params: BodyParams, name: str = "body",
     bif = np.array([p.aortic_bifurcation_x_mm, hiatus[1] - p.lordosis_mm, -lt - la])
     renal = np.array([0.5 * (hiatus[0] + bif[0]), hiatus[1] - 0.4 * p.lordosis_mm, -lt - 45.0])
     mid_thor = 0.5 * (top + hiatus) + np.array([p.thoracic_sway_mm, 3.0, 0.0])
-    aorta = _Path(_catmull_rom([bif, renal, hiatus, mid_thor, top], SUPERIOR, SUPERIOR))
+    # the top 25 mm run straight up, as the neck's descending aorta leaves its lower end
+    aorta = _Path(_catmull_rom([bif, renal, hiatus, mid_thor, top - 25.0 * SUPERIOR, top],
+                               SUPERIOR, SUPERIOR))
     s_hiatus = aorta.nearest_s(hiatus)
     r_aorta = _taper([(0, p.aorta_bifurcation_radius_mm),
                       (aorta.nearest_s(renal), 0.5 * (p.aorta_bifurcation_radius_mm
@@ -847,13 +849,15 @@ def build_body(params: BodyParams, name: str = "body",
                       [(0, p.iia_radius_mm), (-1, 0.8 * p.iia_radius_mm)])
         lateral, drop, ant = p.eia_lateral_mm, p.eia_drop_mm, p.eia_anterior_mm
         groin = ibif + lateral * lat + ant * ANTERIOR - drop * SUPERIOR
+        # the EIA curves down into the femoral over the pelvic brim: one tangent at the groin
+        at_groin = _unit(INFERIOR + 0.35 * lat + 0.3 * ANTERIOR)
         eia = _vessel([ibif, ibif + 10.0 * lat + 6.0 * ANTERIOR - 28.0 * SUPERIOR,
                        ibif + 0.75 * lateral * lat + 0.7 * ant * ANTERIOR - 0.7 * drop * SUPERIOR,
-                       groin], [(0, r_eia), (-1, 0.97 * r_eia)])
+                       groin], [(0, r_eia), (-1, 0.97 * r_eia)], d_cia, at_groin)
         lf = p.cfa_length_mm
-        fa = _vessel([groin, groin - 2.0 * lat + 3.0 * ANTERIOR - 0.5 * lf * SUPERIOR,
-                      groin - 3.0 * lat + 2.0 * ANTERIOR - lf * SUPERIOR],
-                     [(0, r_fa), (-1, 0.97 * r_fa)], -SUPERIOR)
+        fa = _vessel([groin, groin + 1.0 * lat + 3.0 * ANTERIOR - 0.5 * lf * SUPERIOR,
+                      groin - 1.0 * lat + 2.0 * ANTERIOR - lf * SUPERIOR],
+                     [(0, r_fa), (-1, 0.97 * r_fa)], at_groin, INFERIOR)
         legs[side] = {"CIA": cia, "IIA": iia, "EIA": eia, "FA": fa}
 
     def rev(pr):
