@@ -6,7 +6,8 @@ the tree; ``synth_body(seed)`` does the same with :class:`BodyParams`; ``synth_p
 fuses a neck with the shared body (the paper used one body CTA for all 40 patients). Keyword
 overrides force any parameter (``synth_neck(3, arch_type="III", bovine=True)``); every parameter
 takes one uniform variate from the seed in a fixed order, so forcing one leaves all the others
-as they were.
+as they were, except those drawn relative to it (the elevation ratio, arch height and apex
+position follow the arch type; ascending and descending radii follow the arch radius).
 
 Coordinates are LPS millimetres (+x patient left, +y posterior, +z superior). The neck's origin
 is at the top of the aortic-arch centerline (z = 0) on the patient's midline. Trees follow the
@@ -924,7 +925,9 @@ def lumen_clashes(tree: VesselTree, slack: float = 4.0) -> list[tuple[str, float
     br = tree.branches
     depth = {tree.root_node: 0.0}
     todo = [tree.root_node]
-    out = tree._out_edges()
+    out: dict[int, list[int]] = {}
+    for k, b in enumerate(br):
+        out.setdefault(b.start_node, []).append(k)
     while todo:
         n = todo.pop()
         for i in out.get(n, []):
