@@ -3,9 +3,10 @@
 import math
 
 import numpy as np
+from scipy import stats
+
 from endonav.pef.evaluation import Episode, metrics, run_episodes, t_test
 from endonav.pef.stand_in import make_env
-from scipy import stats
 
 
 def ep(success, time_s=1.0, d0=10.0, dT=0.0, task=0):

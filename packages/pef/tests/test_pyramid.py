@@ -1,6 +1,7 @@
 """The pyramid's shape follows from its declaration (paper, "PEF: Implementation")."""
 
 import pytest
+
 from endonav.pef.pyramid import Dimension, Pyramid, PyramidError
 
 TASKS = ["A1", "A2L", "A2R", "A3L", "A3R"]

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from endonav.agents.buffer import ReplayBuffer
 from endonav.pef.experiment import experiment_from_dict
 from endonav.pef.node import NodeStore

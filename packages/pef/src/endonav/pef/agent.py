@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
 from endonav.agents.buffer import ReplayBuffer, read_manifest
 from endonav.agents.checkpoint import load_state, save_state
 from endonav.agents.config import SACConfig, TDMPC2Config

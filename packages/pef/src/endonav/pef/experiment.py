@@ -124,7 +124,9 @@ class Experiment:
     @property
     def has_placeholders(self) -> bool:
         """True while a dimension's dataset is not built (placeholder values "<...>")."""
-        return any(v.startswith("<") for d in self.pyramid.dimensions for v in d.values)
+        values = [v for d in self.pyramid.dimensions for v in d.values]
+        values += [v for vs in self.evaluation.get("values", {}).values() for v in vs]
+        return any(v.startswith("<") for v in values)
 
     def test_pyramid(self) -> Pyramid:
         """The pyramid's dimensions with the evaluation's values (e.g. unseen vasculatures)."""
@@ -214,12 +216,15 @@ def experiment_from_dict(raw: dict, source: str = "", path: str = "<dict>") -> E
                               dict(m.get("training", {})), layers, m.get("label", name)))
     if not methods:
         raise ExperimentError(f"{path}: [methods] declares no method")
+    evaluation = {"episodes": 50, "split": "test", "num_envs": 1, **raw.get("evaluation", {})}
+    evaluation["values"] = {k: (_values(v, k, path) if isinstance(v, dict) else list(v))
+                            for k, v in evaluation.get("values", {}).items()}
     e = Experiment(
         name=need(exp, "name", "experiment"), source=source, path=path,
         seed=int(exp.get("seed", 0)), pyramid=pyramid, env_factory=need(env, "factory", "env"),
         env_kwargs=dict(env.get("kwargs", {})), training=dict(raw.get("training", {})),
         agents={k: dict(v) for k, v in raw.get("agents", {}).items()}, methods=methods,
-        evaluation={"episodes": 50, "split": "test", "num_envs": 1, **raw.get("evaluation", {})},
+        evaluation=evaluation,
         report=dict(raw.get("report", {})), executor=dict(raw.get("executor", {})), raw=raw)
     for m in methods:  # fail early on unknown settings
         e.agent_for(m)

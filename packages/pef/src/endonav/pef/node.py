@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from endonav.agents.buffer import fuse
 
 from . import agent as agents
