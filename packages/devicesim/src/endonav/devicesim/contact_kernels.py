@@ -12,6 +12,7 @@ by it (kinetic friction).
 from __future__ import annotations
 
 import warp as wp
+
 from endonav.devicesim.rod_kernels import Devices, Layout
 
 DEEP_INSIDE = -1

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
+
 from endonav.devicesim.contact_kernels import Walls
 from endonav.devicesim.devices import MAX_TIP_ARCS, DeviceSpec
 from endonav.devicesim.rod_kernels import Devices, Layout

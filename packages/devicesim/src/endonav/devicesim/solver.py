@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+
 from endonav.devicesim import contact_kernels as ck
 from endonav.devicesim import rod_kernels as rk
 from endonav.devicesim.model import Control, Model, State
@@ -145,8 +146,9 @@ class SolverCosseratDirect:
 
 def reset_envs(model: Model, state: State, envs=None, inserted_length=None) -> None:
     """Put the chosen environments (all if None) back to the start: devices straight along
-    the access axis (tips relax to their rest shape in the first steps), inserted by ``inserted_length`` (per device,
-    mm; the model's defaults if None). Other environments are untouched."""
+    the access axis (tips relax to their rest shape in the first steps), inserted by
+    ``inserted_length`` (per device, mm; the model's defaults if None). Other environments
+    are untouched."""
     e = model.n_envs
     mask = np.zeros(e, dtype=np.int32)
     if envs is None:

@@ -1,0 +1,147 @@
+"""Insertion through the access point, containment in the tube union, batching and faults."""
+
+import numpy as np
+import pytest
+from devicesim_helpers import bend_tube
+
+from endonav.devicesim import (
+    GUIDEWIRE_0035,
+    MP_CATHETER_0441,
+    ModelBuilder,
+    SolverConfig,
+    SolverCosseratDirect,
+    TubeSet,
+    build_grid,
+    device,
+    reset_envs,
+)
+
+
+def y_tree():
+    """A parent tube splitting into two children at (60, 0, 0): a small bifurcation."""
+    parent = np.stack([np.arange(0.0, 61.0, 1.0), np.zeros(61), np.zeros(61)], 1)
+    s = np.arange(1.0, 81.0, 1.0)
+    up = np.stack([60 + s * np.cos(0.5), s * np.sin(0.5), np.zeros_like(s)], 1)
+    down = np.stack([60 + s * np.cos(-0.7), s * np.sin(-0.7), np.zeros_like(s)], 1)
+    p0 = np.concatenate([parent[:-1], np.vstack([parent[-1], up[:-1]]),
+                         np.vstack([parent[-1], down[:-1]])])
+    p1 = np.concatenate([parent[1:], up, down])
+    r0 = np.concatenate([np.full(60, 4.0), np.full(80, 3.0), np.full(80, 2.5)])
+    return TubeSet(p0, p1, r0, r0.copy(), parent[0], np.array([1.0, 0.0, 0.0]), "y")
+
+
+def test_grid_query_matches_brute_force_distance():
+    tubes = y_tree()
+    grid = build_grid(tubes, margin=1.0, cell_size=2.0)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-5, -50, -8], [130, 60, 8], size=(8000, 3))
+    sd = tubes.signed_distance(pts)
+    # a point near the wall must find the true nearest tube among its cell's candidates
+    cell = np.floor((pts - grid.origin) / grid.cell_size).astype(int)
+    inside_grid = np.all((cell >= 0) & (cell < grid.dims), axis=1)
+    flat = (cell[:, 0] * grid.dims[1] + cell[:, 1]) * grid.dims[2] + cell[:, 2]
+    checked = 0
+    for i in np.flatnonzero(inside_grid & (np.abs(sd) < 1.0)):
+        c = flat[i]
+        count = grid.cell_count[c]
+        assert count != -1, "a cell near the wall was marked deep inside"
+        if count == 0:
+            continue
+        items = grid.items[grid.cell_begin[c]:grid.cell_begin[c] + count]
+        sub = TubeSet(tubes.p0[items], tubes.p1[items], tubes.r0[items], tubes.r1[items],
+                      tubes.insertion_point, tubes.insertion_direction)
+        assert abs(sub.signed_distance(pts[i:i + 1])[0] - sd[i]) < 1e-9
+        checked += 1
+    assert checked > 200
+    # deep-inside cells really are inside by the margin
+    deep = inside_grid & (grid.cell_count[np.clip(flat, 0, len(grid.cell_count) - 1)] == -1)
+    assert np.all(sd[deep] < -1.0)
+
+
+def push(model, steps, speed=40.0, rotation=0.0, config=None):
+    state = model.state()
+    control = model.control()
+    nd = model.n_devices
+    control.translation_speed.assign(np.full(model.n_envs * nd, speed, np.float32))
+    control.rotation_speed.assign(np.full(model.n_envs * nd, rotation, np.float32))
+    solver = SolverCosseratDirect(model, config)
+    track = []
+    for _ in range(steps):
+        solver.step(state, state, control)
+        track.append(state.positions.numpy().copy())
+    return state, np.array(track)
+
+
+def test_a_pushed_wire_follows_a_bend_and_stays_in_the_lumen():
+    pts, radii = bend_tube()
+    tube = TubeSet.from_polyline(pts, radii)
+    b = ModelBuilder([GUIDEWIRE_0035], initial_inserted=[20.0], friction=0.1)
+    b.add_envs([b.add_vasculature(tube)])
+    model = b.finalize("cpu")
+    state, track = push(model, 22)  # 20 -> 137 mm, around the bend
+    assert state.fault.numpy()[0] == 0
+    assert np.all(np.isfinite(track))
+    assert abs(state.inserted_length.numpy()[0] - (20 + 22 * 40 / 7.5)) < 1e-2
+    # every vertex of every step inside the lumen, up to 0.05 mm
+    worst = max((tube.signed_distance(x) + GUIDEWIRE_0035.radius).max() for x in track)
+    assert worst < 0.05
+    # the tip went round the 90 degree bend: it now points along +y
+    tip, behind = track[-1][0], track[-1][5]
+    assert tip[1] > 40.0 and (tip - behind)[1] / np.linalg.norm(tip - behind) > 0.8
+
+
+def test_environments_are_independent_and_a_fault_is_reset_alone():
+    pts, radii = bend_tube()
+    b = ModelBuilder([GUIDEWIRE_0035], initial_inserted=[20.0])
+    v0 = b.add_vasculature(TubeSet.from_polyline(pts, radii))
+    v1 = b.add_vasculature(y_tree())
+    b.add_envs([v0, v1, v0])
+    model = b.finalize("cpu")
+    state, track = push(model, 12)  # tip at 84 mm: in the bend of one, past the fork of other
+    x = track[-1].reshape(3, -1, 3)
+    # env 0 and env 2 hold the same patient and commands: identical; env 1 differs
+    assert np.array_equal(x[0], x[2])
+    assert not np.allclose(x[0], x[1])
+    # poison env 1: it is flagged and frozen, the others go on
+    pos = state.positions.numpy()
+    pos[model.vertices_per_env + 3] = np.nan
+    state.positions.assign(pos)
+    solver = SolverCosseratDirect(model)
+    control = model.control()
+    control.translation_speed.assign(np.full(3, 40.0, np.float32))
+    solver.step(state, state, control)
+    assert list(state.fault.numpy()) == [0, 1, 0]
+    assert np.all(np.isfinite(state.positions.numpy().reshape(3, -1, 3)[[0, 2]]))
+    reset_envs(model, state, envs=[1])
+    assert list(state.fault.numpy()) == [0, 0, 0]
+    assert np.all(np.isfinite(state.positions.numpy()))
+    assert state.inserted_length.numpy()[1] == pytest.approx(20.0)
+    assert state.inserted_length.numpy()[0] > 80.0
+
+
+def test_torch_views_share_memory_with_warp():
+    b = ModelBuilder([GUIDEWIRE_0035], initial_inserted=[20.0])
+    b.add_free_envs(2)
+    model = b.finalize("cpu")
+    state = model.state()
+    views = state.torch()
+    assert tuple(views["positions"].shape) == (2, GUIDEWIRE_0035.n_vertices, 3)
+    views["positions"][1, 0, 2] = 123.0
+    assert state.positions.numpy()[GUIDEWIRE_0035.n_vertices, 2] == 123.0
+
+
+def test_bad_input_gets_one_clear_error():
+    with pytest.raises(KeyError, match="unknown device 'j_wire'"):
+        device("j_wire")
+    with pytest.raises(ValueError, match=r"radius r0\[1\]"):
+        TubeSet.from_polyline([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [1.0, np.nan, 1.0])
+    from dataclasses import replace
+    fat = replace(GUIDEWIRE_0035, outer_diameter=1.2)
+    with pytest.raises(ValueError, match="does not fit the lumen"):
+        b = ModelBuilder([fat, MP_CATHETER_0441])
+        b.add_free_envs(1)
+        b.finalize("cpu")
+    with pytest.raises(ValueError, match="invalid young_modulus"):
+        replace(GUIDEWIRE_0035, young_modulus=float("nan"))
+    with pytest.raises(ValueError, match="substeps"):
+        SolverConfig(substeps=0)
