@@ -5,7 +5,7 @@ Needs nothing but Python 3.11+. On first use it creates ``.venv/`` in the reposi
 installs every package under ``packages/`` (editable, with its test extras); it reinstalls only
 when a ``pyproject.toml`` changes.
 
-    python3 tools/dev.py demo          # the main job on a small built-in default (CPU, no downloads)
+    python3 tools/dev.py demo          # the main job on a small built-in default (CPU only)
     python3 tools/dev.py test          # every test (CPU); extra arguments go to pytest
     python3 tools/dev.py test --slow   # also the slow learning checks
     python3 tools/dev.py run CMD ...   # run any command inside the environment
@@ -101,8 +101,9 @@ def main(argv: list[str]) -> int:
             args = ["-m", "not slow", *args]
         return subprocess.call([py, "-m", "pytest", *args], cwd=ROOT, env=_env())
     if cmd == "run":
-        return subprocess.call([py, *rest] if rest and rest[0].endswith(".py") else rest,
-                               cwd=ROOT, env={**_env(), "PATH": f"{_python().parent}{os.pathsep}{os.environ.get('PATH', '')}"})
+        path = f"{_python().parent}{os.pathsep}{os.environ.get('PATH', '')}"
+        argv = [py, *rest] if rest and rest[0].endswith(".py") else rest
+        return subprocess.call(argv, cwd=ROOT, env={**_env(), "PATH": path})
     print(f"dev.py: unknown command {cmd!r}; see `python3 tools/dev.py --help`", file=sys.stderr)
     return 2
 

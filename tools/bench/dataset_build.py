@@ -36,15 +36,16 @@ def main() -> None:
                           workers=args.workers, segments_per_circle=args.segments)
         wall = time.perf_counter() - t0
     per = [p["seconds"] for p in m["patients"]]
-    result = {"date": date.today().isoformat(), "machine": platform.processor() or platform.machine(),
+    result = {"date": date.today().isoformat(),
+              "machine": platform.processor() or platform.machine(),
               "cpus": os.cpu_count(), "patients": args.patients, "workers": args.workers,
               "segments_per_circle": args.segments, "wall_s": round(wall, 2),
               "per_patient_median_s": round(statistics.median(per), 3),
               "per_patient_max_s": round(max(per), 3),
               "mean_branches": statistics.mean(p["branches"] for p in m["patients"])}
     print(f"{'patients':>9} {'workers':>8} {'wall s':>8} {'median s/patient':>17} {'max s':>7}")
-    print(f"{args.patients:>9} {args.workers:>8} {wall:>8.1f} {result['per_patient_median_s']:>17.2f} "
-          f"{result['per_patient_max_s']:>7.2f}")
+    med, mx = result["per_patient_median_s"], result["per_patient_max_s"]
+    print(f"{args.patients:>9} {args.workers:>8} {wall:>8.1f} {med:>17.2f} {mx:>7.2f}")
     out = Path(args.json)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

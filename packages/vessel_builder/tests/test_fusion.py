@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from endonav.vessel_builder.fusion import fuse
 from endonav.vessel_builder.synth import synth_body, synth_neck, synth_patient
 from endonav.vessel_builder.tree import CoordinateFrame, Label, TreeError, VesselTree

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from endonav.vessel_builder.mesh import lumen_mesh
 from endonav.vessel_builder.tree import VesselTree
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from matplotlib.image import imread
+
 from endonav.vessel_builder.regions import Interval, TaskRegion
 from endonav.vessel_builder.render import (
     BACKGROUND,
@@ -14,7 +16,6 @@ from endonav.vessel_builder.render import (
     render_patient,
 )
 from endonav.vessel_builder.tree import CoordinateFrame, VesselTree
-from matplotlib.image import imread
 
 LPS = CoordinateFrame.standard("LPS")
 # Rotated like the stEVE benchmark: head towards file -x.

@@ -10,6 +10,9 @@ from hypothesis import strategies as st
 from endonav.vessel_builder.slicer import SlicerError, import_slicer, read_curve
 from endonav.vessel_builder.tree import Label, TreeError
 
+FIXTURE = HealthCheck.function_scoped_fixture
+NUMBER = st.floats(-1e3, 1e3) | st.just(float("nan")) | st.just(float("inf"))
+
 
 def line(a, b, n=11):
     return np.linspace(a, b, n)
@@ -91,7 +94,7 @@ def test_a_loop_is_cut_at_the_farther_arrival(tmp_path, write_curve):
     assert len(tree.leaves()) == 2  # the long arc now ends free beside the short one's end
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, suppress_health_check=[FIXTURE])
 @given(doc=st.recursive(
     st.none() | st.booleans() | st.floats(allow_nan=True) | st.integers() | st.text(max_size=5),
     lambda c: st.lists(c, max_size=4) | st.dictionaries(
@@ -111,8 +114,8 @@ def test_fuzzed_files_fail_cleanly(tmp_path, doc):
         assert np.all(np.isfinite(c.points)) and np.all(c.radii > 0)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(pts=st.lists(st.tuples(*[st.floats(-1e3, 1e3) | st.just(float('nan')) | st.just(float('inf'))] * 3),
+@settings(max_examples=40, deadline=None, suppress_health_check=[FIXTURE])
+@given(pts=st.lists(st.tuples(*[NUMBER] * 3),
                     min_size=0, max_size=6),
        rad=st.lists(st.floats(-5, 5) | st.just(float('nan')), min_size=0, max_size=6))
 def test_fuzzed_geometry_fails_cleanly(tmp_path, pts, rad):

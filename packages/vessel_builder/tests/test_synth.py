@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+
 from endonav.vessel_builder.synth import (
     NeckParams,
     lumen_clashes,

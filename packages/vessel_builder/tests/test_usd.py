@@ -7,11 +7,12 @@ import re
 import numpy as np
 import pytest
 import trimesh
+from pxr import Sdf, Usd, UsdGeom
+
 from endonav.vessel_builder.mesh import lumen_mesh
 from endonav.vessel_builder.regions import Interval, TaskRegion
 from endonav.vessel_builder.tree import CoordinateFrame, Label, TreeError, VesselTree
 from endonav.vessel_builder.usd import export_mesh, read_patient, write_patient
-from pxr import Sdf, Usd, UsdGeom
 
 
 @pytest.fixture(scope="module")

@@ -85,7 +85,7 @@ def _split_long_cca(tree: VesselTree, rules: dict[str, str]) -> VesselTree:
 
 
 def infer_labels(tree: VesselTree) -> tuple[VesselTree, dict[str, str]]:
-    """Label the unlabelled (``other``) branches of ``tree``; returns the tree and the rules used."""
+    """Label the ``other`` branches of ``tree``; returns the new tree and the rule per branch."""
     rules: dict[str, str] = {}
     named = [b for b in tree.branches if b.label in (Label.LCCA, Label.RCCA)]
     if not named:
@@ -226,7 +226,8 @@ def infer_labels(tree: VesselTree) -> tuple[VesselTree, dict[str, str]]:
             for k, lab in ((ica, f"{side}ICA"), (eca, f"{side}ECA")):
                 set_label(k, lab, "rule 6: carotid bifurcation")
                 cur = k
-                while kids2 := [c for c in tree.children(cur.name) if labels[c.name] == Label.OTHER]:
+                while kids2 := [c for c in tree.children(cur.name)
+                                if labels[c.name] == Label.OTHER]:
                     cur = max(kids2, key=lambda c: float(np.median(c.radii)))
                     set_label(cur, lab, "rule 6: widest continuation")
     for b in tree.branches:

@@ -70,8 +70,9 @@ def cmd_synth(args) -> int:
 def cmd_dataset(args) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
-    from .dataset import build_dataset
+    from .dataset import build_dataset, check_output
 
+    check_output(Path(args.out), args.patients, args.overwrite)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), transient=False) as bar:
         task = bar.add_task("building patients", total=args.patients)

@@ -59,7 +59,7 @@ def patient_seeds(seed: int, n: int) -> list[int]:
 def split_sizes(n: int) -> dict[str, int]:
     """Patients in Train10, Train30 and Test10 for a dataset of ``n`` (10/30/10 at n = 40)."""
     if n < 2:
-        raise DatasetError(f"a dataset needs at least 2 patients (one to train, one unseen), got {n}")
+        raise DatasetError(f"a dataset needs at least 2 patients (to train and unseen), got {n}")
     test = max(1, round(n * 10 / PAPER_PATIENTS))
     train30 = n - test
     train10 = max(1, min(train30, round(n * 10 / PAPER_PATIENTS)))
@@ -102,6 +102,17 @@ def _build_one(args: tuple[int, int, Path, int, float]) -> dict:
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
+def check_output(out: Path, patients: int, overwrite: bool) -> None:
+    """Refuse impossible sizes and folders that already hold something (before any work)."""
+    if patients < 2:
+        raise DatasetError(f"{out}: a dataset needs at least 2 patients, got {patients}")
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"{out}: exists and is not a folder")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise DatasetError(f"{out}: folder is not empty (pass overwrite=True / --overwrite to "
+                           "replace its dataset)")
+
+
 def build_dataset(out: str | Path, patients: int = PAPER_PATIENTS, seed: int = 0,
                   workers: int | None = None, segments_per_circle: int = 16,
                   max_edge_mm: float = 4.0, overwrite: bool = False,
@@ -113,11 +124,7 @@ def build_dataset(out: str | Path, patients: int = PAPER_PATIENTS, seed: int = 0
     total)`` is called as patients finish. Returns the manifest.
     """
     out = Path(out)
-    if patients < 2:
-        raise DatasetError(f"{out}: a dataset needs at least 2 patients, got {patients}")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise DatasetError(f"{out}: folder is not empty (pass overwrite=True / --overwrite to "
-                           "replace its dataset)")
+    check_output(out, patients, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     if overwrite:
         for f in out.glob("patient_*.usdc"):
@@ -163,7 +170,8 @@ class Dataset:
         root = Path(root)
         f = root / MANIFEST
         if not f.is_file():
-            raise DatasetError(f"{root}: no {MANIFEST} (not a dataset, or its build did not finish)")
+            raise DatasetError(f"{root}: no {MANIFEST} (not a dataset, or its build did not "
+                               "finish)")
         try:
             m = json.loads(f.read_text())
         except json.JSONDecodeError as e:

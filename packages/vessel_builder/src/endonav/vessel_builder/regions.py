@@ -4,13 +4,12 @@ A region is a list of :class:`Interval` (a branch name and an arc-length range a
 the branch's start). :func:`task_regions` derives them from the labels. Lengths are measured
 along *chains*: the consecutive branches carrying one label on the way from the insertion.
 
-| task | start region | finish region (targets) |
-|---|---|---|
-| A1  | insertion-side common iliac + lowest ``A1_START_MM`` of the aorta | top of the descending aorta: last ``DA_TOP_MM`` below the LSA origin |
-| A2L | A1's finish | LCCA, fraction ``CCA_STABLE`` of its length (a stable catheter base) |
-| A2R | A1's finish | RCCA (reached through the BCT), same fraction |
-| A3L | A2L's finish | LICA, ``ICA_TARGET_MM`` beyond the carotid bifurcation |
-| A3R | A2R's finish | RICA, same |
+- A1: from the insertion-side common iliac and the lowest ``A1_START_MM`` of the aorta to the
+  top of the descending aorta (the last ``DA_TOP_MM`` below the LSA origin);
+- A2L: from A1's finish to the LCCA, fraction ``CCA_STABLE`` of its length (a stable base);
+- A2R: from A1's finish to the RCCA (reached through the BCT), same fraction;
+- A3L: from A2L's finish to the LICA, ``ICA_TARGET_MM`` past the carotid bifurcation;
+- A3R: from A2R's finish to the RICA, same.
 
 The top of the descending aorta is the origin of the LSA (or, without one, of the first arch
 branch met coming up from the insertion). A2L is also scored as *lower branch*: its ``entry``

@@ -107,7 +107,8 @@ def read_curve(path: str | Path) -> SlicerCurve:
     bad = np.flatnonzero(~np.all(np.isfinite(pts), axis=1))
     if bad.size:
         raise SlicerError(f"{where}: control point {bad[0]} has a non-finite position")
-    meas = [x for x in m.get("measurements", []) if isinstance(x, dict) and x.get("name") == "Radius"]
+    meas = [x for x in m.get("measurements", [])
+            if isinstance(x, dict) and x.get("name") == "Radius"]
     if not meas:
         raise SlicerError(f"{where}: no 'Radius' measurement (export the curve from VMTK "
                           "centerline extraction with radii)")
@@ -281,8 +282,9 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
     edge_nodes = cid.reshape(-1, 2)  # piece i joins nodes edge_nodes[i]
     for i, (a, b) in enumerate(edge_nodes):
         if a == b:
-            raise SlicerError(f"{pieces[i].source}: curve {pieces[i].name!r} starts and ends within "
-                              f"{tolerance_mm} mm of the same point (a loop); lower the tolerance")
+            raise SlicerError(f"{pieces[i].source}: curve {pieces[i].name!r} starts and ends "
+                              f"within {tolerance_mm} mm of the same point (a loop); lower the "
+                              "tolerance")
 
     # connectivity
     lengths = np.array([np.linalg.norm(np.diff(p.points, axis=0), axis=1).sum() for p in pieces])
@@ -331,8 +333,9 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
             if has_parent[far]:  # closes a cycle: give it its own end node
                 nodes.append(node_pos[far].copy())
                 far_id = len(nodes) - 1
-                report.cycles_cut.append(f"{p.name}: its end near {np.round(node_pos[far], 1).tolist()} "
-                                         "was left free to break a loop")
+                near_pt = np.round(node_pos[far], 1).tolist()
+                report.cycles_cut.append(f"{p.name}: its end near {near_pt} was left free to "
+                                         "break a loop")
             else:
                 far_id = far
                 has_parent[far] = True
@@ -380,8 +383,11 @@ def _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion):
     """
     free = [(i, k) for i in range(len(pieces)) for k in (0, 1) if degree[edge_nodes[i, k]] == 1]
     if insertion is not None:
-        hits = [(i, k) for i, k in free if insertion in (pieces[i].name, Path(pieces[i].source).name,
-                                                           Path(pieces[i].source).name.split(".")[0])]
+        def names(i):
+            f = Path(pieces[i].source).name
+            return (pieces[i].name, f, f.split(".")[0])
+
+        hits = [(i, k) for i, k in free if insertion in names(i)]
         if not hits:
             raise SlicerError(f"insertion {insertion!r} is not a curve with a free end; free ends: "
                               f"{sorted({pieces[i].name for i, _ in free})}")
@@ -406,7 +412,8 @@ def _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion):
     lo, hi = heights.min(), heights.max()
     r_fem = radius_at(fem)
     cand = [j for j, (i, k) in enumerate(free)
-            if heights[j] <= lo + 0.15 * (hi - lo) and _end_radius(pieces[i], bool(k)) >= 0.5 * r_fem]
+            if heights[j] <= lo + 0.15 * (hi - lo)
+            and _end_radius(pieces[i], bool(k)) >= 0.5 * r_fem]
     if left is not None:
         j = min(cand, key=lambda j: float(node_pos[free_nodes[j]] @ left))
     else:

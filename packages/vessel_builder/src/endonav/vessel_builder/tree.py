@@ -424,7 +424,8 @@ class VesselTree:
                    insertion_direction=pts[1] - pts[0], name=name)
 
     @classmethod
-    def from_rooted_polylines(cls, polylines: Iterable[tuple[str, str, np.ndarray, np.ndarray, str | None]],
+    def from_rooted_polylines(cls, polylines: Iterable[tuple[str, str, np.ndarray, np.ndarray,
+                                                              str | None]],
                               insertion_direction: np.ndarray | None = None,
                               frame: CoordinateFrame | None = None, name: str = "patient",
                               metadata: Mapping[str, object] | None = None) -> VesselTree:
