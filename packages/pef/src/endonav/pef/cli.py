@@ -32,7 +32,7 @@ class _Console:
     def __init__(self):
         from rich.console import Console
 
-        self._c = Console(highlight=False)
+        self._c = Console(highlight=False, soft_wrap=True)
 
     def print(self, *objs, **kw):
         from rich.markup import escape

@@ -10,6 +10,7 @@ per-episode values."""
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -142,7 +143,8 @@ def t_test(a: Sequence[float], b: Sequence[float]) -> dict:
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     if len(a) < 2 or len(b) < 2:
         return {"t": math.nan, "p": math.nan, "significant": False, "n": [len(a), len(b)]}
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (nearly) constant samples
         res = stats.ttest_ind(a, b, equal_var=True, alternative="two-sided")
     t, p = float(res.statistic), float(res.pvalue)
     return {"t": t, "p": p, "significant": bool(p < 0.05), "n": [len(a), len(b)]}

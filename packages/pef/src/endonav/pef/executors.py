@@ -77,7 +77,8 @@ class RayExecutor:
         self._owns = False
         if not ray.is_initialized():
             kw = dict(init_kwargs or {})
-            if address is None:
+            if address is None:  # always a fresh local cluster, never one found lying around
+                address = "local"
                 kw.setdefault("num_cpus", num_cpus)
                 kw.setdefault("num_gpus", num_gpus)
                 kw.setdefault("include_dashboard", False)

@@ -194,6 +194,7 @@ def plot_training_curves(exp: Experiment, root: Path, path: Path) -> None:
     plt = _plt()
     store = NodeStore(root)
     methods = [m.name for m in exp.methods]
+    labels = {m.name: m.label for m in exp.methods}
     fig, axes = plt.subplots(1, len(methods), figsize=(3.2 * len(methods), 2.8), squeeze=False)
     colors = plt.get_cmap("viridis")
     for ax, m in zip(axes[0], methods, strict=True):
@@ -207,7 +208,10 @@ def plot_training_curves(exp: Experiment, root: Path, path: Path) -> None:
             ax.plot([r["env_steps"] for r in log], [r["sr"] for r in log], marker=".",
                     color=colors(n.layer / top), alpha=0.4 if n.layer == 0 else 0.9,
                     lw=1 if n.layer == 0 else 2)
-        ax.set_title(m, fontsize=9)
+        for layer in sorted({n.layer for n in nodes}):
+            ax.plot([], [], color=colors(layer / top), label=f"layer {layer}")
+        ax.legend(fontsize=7)
+        ax.set_title(labels[m], fontsize=9)
         ax.set_xlabel("environment steps")
         ax.set_ylabel("eval SR (%)")
         ax.set_ylim(-2, 102)

@@ -49,8 +49,8 @@ class PointReachVectorEnv(gym.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "control_dt": 0.1333}
 
     def __init__(self, configurations: Sequence[Mapping], split: str, seed: int, num_envs: int,
-                 max_steps: int = 50, speed: float = 0.15, radius: float = 0.15,
-                 distance: float = 1.0):
+                 max_steps: int = 50, speed: float = 0.15, radius: float = 0.2,
+                 distance: float = 0.6):
         if not configurations:
             raise ValueError("PointReachVectorEnv needs at least one configuration")
         _fault_injection(configurations, split)
