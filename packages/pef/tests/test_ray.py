@@ -24,7 +24,7 @@ def _tensors(tree, prefix=""):
 
 
 def _strip(log):
-    return [{k: v for k, v in r.items() if k != "wall_s"} for r in log]
+    return [{k: v for k, v in r.items() if k != "train_s"} for r in log]
 
 
 @pytest.fixture

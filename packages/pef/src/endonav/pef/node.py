@@ -33,10 +33,10 @@ import torch
 from endonav.agents.buffer import fuse
 
 from . import agent as agents
-from .envs import check_info, make_env
-from .evaluation import metrics, run_episodes
+from .envs import make_env
 from .hashing import canonical_json, digest, sha256_file
 from .provenance import code_version, device_name
+from .training import LoopSettings, train_loop
 
 SPEC_FORMAT = "endonav-pef-node/1"
 
@@ -206,7 +206,6 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict) -> dict:
     kind = spec["agent"]["kind"]
     cfg = agents.agent_config(kind, spec["agent"]["config"])
     agent = agents.build_agent(kind, cfg, obs_dim, act_dim, tr["episode_length"], device)
-    multi = agents.uses_task(agent)
     budget = int(tr["steps"])
 
     # B_init: the multiset union of the parents' post-training buffers (eq. pef_layer_inputs)
@@ -228,67 +227,20 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict) -> dict:
                 "best_sr": None, "pid": os.getpid(), "host": socket.gethostname(),
                 "started": t_start, "updated": time.time(), "initial_transitions": n_init}
     write_json_atomic(out / "progress.json", progress)
+    settings = LoopSettings(
+        steps=budget, eval_interval=int(tr["eval_interval"]),
+        eval_episodes=int(tr["eval_episodes"]), stop_success_rate=float(tr["stop_success_rate"]),
+        seed_steps=agent.seed_steps if n_init == 0 else 0,  # random exploration from scratch
+        pretrain_updates=int(tr["pretrain_updates"] if tr["pretrain_updates"] is not None
+                             else agent.seed_steps * agent.cfg.utd))
 
-    n = env.num_envs
-    obs, info = env.reset(seed=seed)
-    check_info(info, n, f"{env_spec['factory']} reset()")
-    task = np.asarray(info["task_id"])
-    first = np.ones(n, bool)
-    acting = agent.new_acting_state(n)
-    seed_steps = agent.seed_steps if n_init == 0 else 0  # random exploration from scratch only
-    pretrain = int(tr["pretrain_updates"] if tr["pretrain_updates"] is not None
-                   else agent.seed_steps * agent.cfg.utd)
-    min_size = min(agent.cfg.batch_size, capacity)
-    pretrained, due = False, 0.0
-    env_steps, next_eval, updates = 0, int(tr["eval_interval"]), 0
-    best_sr, log = -1.0, []
-    last_progress = time.time()
-    eval_seed = seed + 7919
-    while env_steps < budget:
-        if env_steps < seed_steps:
-            action = rng.uniform(-1.0, 1.0, (n, act_dim)).astype(np.float32)
-        else:
-            action = agent.act(obs, first, acting, task=task if multi else None)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        ended = np.asarray(terminated) | np.asarray(truncated)
-        successor = next_obs
-        if ended.any():  # SAME_STEP autoreset: the true successor is the final observation
-            successor = np.array(next_obs, copy=True)
-            successor[ended] = np.asarray(info["final_obs"])[ended]
-        buffer.add(obs, action, reward, successor, terminated, truncated, task_id=task)
-        obs, first, task = next_obs, ended, np.asarray(info["task_id"])
-        env_steps += n
-        if env_steps >= seed_steps and len(buffer) >= min_size:
-            if not pretrained:  # ref TD-MPC2: one burst of updates on the seed (or fused) data
-                k, pretrained = max(pretrain, 1), True
-            else:
-                due += agent.cfg.utd * n
-                k = int(due)
-                due -= k
-            for _ in range(k):
-                agent.update(buffer)
-            updates += k
-        if env_steps >= next_eval or env_steps >= budget:
-            eps = run_episodes(agent, eval_env, int(tr["eval_episodes"]), eval_seed)
-            m = metrics(eps)
-            per_task = {}
-            for t in sorted({e.task_id for e in eps}):
-                per_task[str(t)] = metrics([e for e in eps if e.task_id == t]).to_json()
-            log.append({"env_steps": env_steps, "updates": updates,
-                        "wall_s": time.time() - t_start, **m.to_json(), "per_task": per_task})
-            if m.sr > best_sr:  # keep the best-SR checkpoint (paper, section "Evaluation")
-                best_sr = m.sr
-                agents.save_checkpoint(out / "checkpoint", kind, agent, cfg, obs_dim, act_dim,
-                                       tr["episode_length"], {"env_steps": env_steps, "sr": m.sr})
-            while next_eval <= env_steps:
-                next_eval += int(tr["eval_interval"])
-            if m.sr >= float(tr["stop_success_rate"]):
-                break
-        if time.time() - last_progress > 2.0:
-            progress.update(env_steps=env_steps, best_sr=best_sr if best_sr >= 0 else None,
-                            updated=time.time())
-            write_json_atomic(out / "progress.json", progress)
-            last_progress = time.time()
+    def save_best(env_steps: int, sr: float) -> None:
+        agents.save_checkpoint(out / "checkpoint", kind, agent, cfg, obs_dim, act_dim,
+                               tr["episode_length"], {"env_steps": env_steps, "sr": sr})
+
+    result = train_loop(agent, env, eval_env, buffer, settings, rng, seed, seed + 7919,
+                        save_best, out / "progress.json", progress)
+    log, env_steps, updates = result.log, result.env_steps, result.updates
     env.close()
     eval_env.close()
     buffer.flush()
