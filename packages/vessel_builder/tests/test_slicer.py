@@ -165,3 +165,14 @@ def test_wrong_tolerance_and_missing_folder(tmp_path):
     with pytest.raises(SlicerError, match="contains no"):
         import_slicer(tmp_path)
     assert issubclass(SlicerError, TreeError)
+
+
+def test_two_curves_between_the_same_ends_make_a_loop_that_is_cut(tmp_path, write_curve):
+    write_curve(tmp_path / "stem.mrk.json", line([0, 0, 0], [0, 0, 50]), [5] * 11)
+    write_curve(tmp_path / "a.mrk.json", line([0, 0, 50], [0, 0, 100]), [2] * 11)
+    bulge = np.c_[5 * np.sin(np.linspace(0, np.pi, 21)), np.zeros(21), np.linspace(50, 100, 21)]
+    write_curve(tmp_path / "b.mrk.json", bulge, [2] * 21)
+    tree, rep = import_slicer(tmp_path, infer=False, insertion="stem")
+    # the straight curve is shorter, so it keeps the junction and the bulging one is cut
+    assert [c.split(":")[0] for c in rep.cycles_cut] == ["b"]
+    assert tree.branch("a").end_node != tree.branch("b").end_node

@@ -288,8 +288,12 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
 
     # connectivity
     lengths = np.array([np.linalg.norm(np.diff(p.points, axis=0), axis=1).sum() for p in pieces])
-    w = coo_matrix((np.r_[lengths, lengths], (np.r_[edge_nodes[:, 0], edge_nodes[:, 1]],
-                                              np.r_[edge_nodes[:, 1], edge_nodes[:, 0]])),
+    shortest: dict[tuple[int, int], float] = {}  # parallel curves: keep the shorter
+    for (a, b), length in zip(edge_nodes, lengths, strict=True):
+        for key in ((int(a), int(b)), (int(b), int(a))):
+            shortest[key] = min(shortest.get(key, np.inf), float(length))
+    rows, cols = (np.array(x, dtype=int) for x in zip(*shortest, strict=True))
+    w = coo_matrix((np.array(list(shortest.values())), (rows, cols)),
                    shape=(n_nodes, n_nodes)).tocsr()
     n_comp, comp = connected_components(w, directed=False)
     if n_comp > 1:
@@ -314,7 +318,6 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
     has_parent[root] = True
     nodes = [p for p in node_pos]
     branches: list[Branch] = []
-    placed: set[int] = set()
     # process pieces in order of their near end's distance, so parents precede children
     pending = list(order)
     while pending:
@@ -342,7 +345,6 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
             pts = pts.copy()
             pts[0], pts[-1] = nodes[near], nodes[far_id]
             branches.append(Branch(p.name, p.label or Label.OTHER, pts, rad.copy(), near, far_id))
-            placed.add(i)
             pending.remove(i)
             progressed = True
         if not progressed:  # pragma: no cover - connectivity was checked above
@@ -441,15 +443,13 @@ def _left_axis(items, sup: np.ndarray) -> np.ndarray | None:
 
 def _infer_frame(branches: Sequence[Branch], insertion_point: np.ndarray,
                  system: str) -> CoordinateFrame:
-    """Patient axes from the data: superior from the insertion towards the highest free end
-    (the one furthest along the centerlines' main direction), left from the named sides."""
-    ends = np.array([b.points[-1] for b in branches])
+    """Patient axes from the data: superior along the principal axis of all centerline points,
+    pointing away from the insertion; left from the named sides (else the convention's)."""
     pts = np.vstack([b.points for b in branches])
     # principal axis of all centerline points, pointing away from the insertion
     c = pts.mean(axis=0)
     _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
     sup = vt[0] if (c - insertion_point) @ vt[0] > 0 else -vt[0]
-    del ends
     left = _left_axis(branches, sup)
     if left is None:
         std = CoordinateFrame.standard(system)
