@@ -50,4 +50,8 @@ def test_run_status_and_report_from_the_command_line(trained, tmp_path, capsys):
     assert (root / "report" / "figures" / "sr_per_task.png").read_bytes()[:4] == b"\x89PNG"
     assert main(["status", str(cfg), "--root", str(root)]) == 0
     assert "8 done, 0 running, 0 pending" in capsys.readouterr().out
-    assert main(["finetune"]) == 2  # not implemented yet, says so
+    assert main(["finetune", str(cfg), "--root", str(root), "--vasculature", "v5", "--side",
+                 "right", "--steps", "20", "--eval-interval", "10", "--eval-episodes", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "| steps | SR (%) | A1 |" in out  # right side: A1 and A2R; this pyramid has A1 only
+    assert "| 0 |" in out and "| 20 |" in out

@@ -4,7 +4,7 @@
     pef status CONFIG [--root DIR] [--verify]
     pef evaluate CONFIG [--root DIR]
     pef report CONFIG [--root DIR]
-    pef finetune ...            (not implemented yet)
+    pef finetune CONFIG --vasculature ID [--side all|left|right] [--steps N] [--minutes M]
     pef configs                 (list the shipped configs)
 
 CONFIG is a shipped config name (demo, train10_test0, train30_test10) or a TOML file. The
@@ -219,10 +219,23 @@ def cmd_report(args) -> int:
 
 
 def cmd_finetune(args) -> int:
-    print("pef finetune is not implemented yet (issue 6, fine-tuning part): it will continue "
-          "training a copy of a generalist on one patient-specific vasculature under a step or "
-          "wall-clock budget.", file=sys.stderr)
-    return 2
+    from .finetune import finetune
+
+    exp = load_experiment(args.config)
+    con = _console()
+    out = finetune(exp, _root(args, exp), args.vasculature, side=args.side, steps=args.steps,
+                   minutes=args.minutes, eval_interval=args.eval_interval,
+                   eval_episodes=args.eval_episodes, method=args.method, device=args.device,
+                   log=con.print)
+    log = json.loads((out / "eval_log.json").read_text())
+    tasks = list(log[0]["per_task"])
+    print("| steps | SR (%) | " + " | ".join(tasks) + " |")
+    print("|---|---|" + "---|" * len(tasks))
+    for r in log:
+        print(f"| {r['env_steps']} | {r['sr']:.1f} | " + " | ".join(
+            f"{r['per_task'][t]['sr']:.1f}" for t in tasks) + " |")
+    con.print(f"outputs: {out} (sr_vs_steps.png, sr_heatmap.png, checkpoint/)")
+    return 0
 
 
 def cmd_configs(args) -> int:
@@ -265,8 +278,16 @@ def main(argv: list[str] | None = None) -> int:
     rep = sub.add_parser("report", help="tables (Markdown, LaTeX) and figures")
     common(rep)
     rep.set_defaults(fn=cmd_report)
-    f = sub.add_parser("finetune", help="(not implemented yet)")
-    f.add_argument("rest", nargs="*")
+    f = sub.add_parser("finetune", help="fine-tune a copy of the generalist on one vasculature")
+    common(f)
+    f.add_argument("--vasculature", required=True, help="the patient (id or file the env reads)")
+    f.add_argument("--side", choices=["all", "left", "right"], default="all",
+                   help="left: A1, A2L, A3L; right: A1, A2R, A3R")
+    f.add_argument("--steps", type=int, default=None, help="step budget (default 1e5)")
+    f.add_argument("--minutes", type=float, default=None, help="training wall-clock budget")
+    f.add_argument("--eval-interval", type=int, default=None, help="default 1e4 steps")
+    f.add_argument("--eval-episodes", type=int, default=None, help="default 50")
+    f.add_argument("--method", default=None, help="whose generalist (first pyramid method)")
     f.set_defaults(fn=cmd_finetune)
     c = sub.add_parser("configs", help="list the shipped configs")
     c.set_defaults(fn=cmd_configs)

@@ -15,6 +15,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+import torch
 from scipy import stats
 
 from .agent import uses_task
@@ -49,7 +50,16 @@ class Episode:
 
 def run_episodes(agent, env, episodes: int, seed: int) -> list[Episode]:
     """Run exactly `episodes` evaluation episodes (the policy in eval mode). Each sub-environment
-    runs a fixed quota of episodes, so short (successful) episodes are not over-represented."""
+    runs a fixed quota of episodes, so short (successful) episodes are not over-represented.
+    The environment and torch's generator (MPPI samples) are seeded with `seed`, torch's state
+    outside is left as it was: the same agent on the same seed scores the same."""
+    device = torch.device(getattr(agent, "device", "cpu"))
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(seed)
+        return _run_episodes(agent, env, episodes, seed)
+
+
+def _run_episodes(agent, env, episodes: int, seed: int) -> list[Episode]:
     n = env.num_envs
     quota = np.full(n, episodes // n)
     quota[: episodes % n] += 1

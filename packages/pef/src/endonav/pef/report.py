@@ -218,3 +218,38 @@ def plot_training_curves(exp: Experiment, root: Path, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_finetune(log: list[dict], curve: Path, heatmap: Path, title: str = "") -> None:
+    """The paper's fine-tuning figures: SR against fine-tuning steps (overall and per task),
+    and a task x steps heatmap of SR."""
+    plt = _plt()
+    steps = [r["env_steps"] for r in log]
+    tasks = list(log[0]["per_task"])
+    fig, ax = plt.subplots(figsize=(4.5, 3.0))
+    ax.plot(steps, [r["sr"] for r in log], marker="o", lw=2, color="k", label="all tasks")
+    for t in tasks:
+        ax.plot(steps, [r["per_task"].get(t, {}).get("sr", np.nan) for r in log], marker=".",
+                lw=1, label=t)
+    ax.set_xlabel("fine-tuning environment steps")
+    ax.set_ylabel("SR (%)")
+    ax.set_ylim(-2, 102)
+    ax.set_title(f"fine-tuning {title}".strip(), fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(curve, dpi=120)
+    plt.close(fig)
+    grid = np.array([[r["per_task"].get(t, {}).get("sr", np.nan) for r in log] for t in tasks])
+    fig, ax = plt.subplots(figsize=(1.5 + 0.7 * len(steps), 0.8 + 0.45 * len(tasks)))
+    im = ax.imshow(grid, vmin=0, vmax=100, cmap="viridis", aspect="auto")
+    for i in range(grid.shape[0]):
+        for j in range(grid.shape[1]):
+            ax.text(j, i, f"{grid[i, j]:.0f}", ha="center", va="center", fontsize=7,
+                    color="w" if grid[i, j] < 60 else "k")
+    ax.set_xticks(range(len(steps)), [f"{s:.3g}" for s in steps], fontsize=7)
+    ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
+    ax.set_xlabel("fine-tuning environment steps")
+    fig.colorbar(im, ax=ax, label="SR (%)")
+    fig.tight_layout()
+    fig.savefig(heatmap, dpi=120)
+    plt.close(fig)
