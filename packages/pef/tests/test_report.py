@@ -17,6 +17,17 @@ def test_best_is_highest_for_sr_lowest_for_pt_and_ties_are_all_bold():
     assert best_columns([None, None], "max") == set()
 
 
+def test_extra_success_measures_become_sr_rows():
+    # e.g. the A2L lower / upper branch measures of the in vitro protocol
+    a = Episode(0, 0, False, 10, 1.0, 10.0, 5.0, {"lower_branch": True})
+    b = Episode(0, 0, False, 10, 1.0, 10.0, 5.0, {"lower_branch": False})
+    evals = {"pef": {"label": "PEF", "metrics": {"A2L": metrics([a, a]).to_json()}},
+             "sac": {"label": "SAC", "metrics": {"A2L": metrics([a, b]).to_json()}}}
+    header, rows, bold = metric_table(evals, ["A2L"], "sr", "max")
+    md = markdown_table(header, rows, bold)
+    assert "| A2L (lower branch) | **100.0** | 50.0 |" in md
+
+
 def test_markdown_and_latex_tables_bold_the_best_method_per_task():
     evals = {"pef": fake_eval("PEF", [True, True, False, True], [10, 12, 60, 14]),
              "sac": fake_eval("SAC", [True, False, False, False], [8, 60, 60, 60])}

@@ -3,6 +3,7 @@
 import json
 import os
 import shutil
+import socket
 import subprocess
 import sys
 
@@ -30,6 +31,24 @@ def test_a_pyramid_trains_each_node_once_and_a_rerun_trains_none(trained):
     assert again.trained == [] and len(again.skipped) == 7
     assert done_markers(root) == before
     assert {r["status"] for r in status(exp, root, verify=True)} == {"done"}
+
+
+def test_status_shows_a_node_in_training_with_its_progress(trained, tmp_path):
+    exp, src, _ = trained
+    root = tmp_path / "run"
+    shutil.copytree(src, root)
+    top = [n for n in exp.plan() if n.final][0]
+    shutil.rmtree(root / "nodes" / top.hash)
+    partial = root / "nodes" / f".{top.hash}.tmp-test"
+    partial.mkdir()
+    (partial / "progress.json").write_text(json.dumps(
+        {"env_steps": 40, "pid": os.getpid(), "host": socket.gethostname(), "updated": 0}))
+    rows = {r["hash"]: r for r in status(exp, root)}
+    assert rows[top.hash]["status"] == "running"
+    assert rows[top.hash]["progress"] == 40 / 160
+    (partial / "progress.json").write_text(json.dumps(  # a dead process: pending again
+        {"env_steps": 40, "pid": 2**22 + 12345, "host": socket.gethostname(), "updated": 0}))
+    assert {r["hash"]: r for r in status(exp, root)}[top.hash]["status"] == "pending"
 
 
 def test_a_node_folder_holds_checkpoint_buffer_eval_log_and_metadata(trained):

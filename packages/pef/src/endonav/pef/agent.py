@@ -69,11 +69,12 @@ def buffer_capacity(agent) -> int:
 
 
 def new_buffer(agent, capacity: int, seed: int) -> ReplayBuffer:
-    return ReplayBuffer(agent.obs_dim, agent.action_dim, capacity, device="cpu", seed=seed)
+    """Storage on the GPU when it fits (half the free memory), else pinned host memory."""
+    return ReplayBuffer(agent.obs_dim, agent.action_dim, capacity, device="auto", seed=seed)
 
 
 def load_buffer(path: Path, capacity: int, seed: int) -> ReplayBuffer:
-    return ReplayBuffer.load(path, capacity=capacity, device="cpu", seed=seed, verify=True)
+    return ReplayBuffer.load(path, capacity=capacity, device="auto", seed=seed, verify=True)
 
 
 def buffer_size_on_disk(path: Path) -> int:
