@@ -21,14 +21,21 @@ from pathlib import Path
 
 from endonav.agents.train import main as train_main
 
-TDMPC2_CPU = ["enc_dim=64", "mlp_dim=128", "latent_dim=64", "batch_size=256", "lstm_dim=0",
-              "buffer_size=100000"]
+TDMPC2_CPU = [
+    "enc_dim=64",
+    "mlp_dim=128",
+    "latent_dim=64",
+    "batch_size=256",
+    "lstm_dim=0",
+    "buffer_size=100000",
+]
 SAC_CPU = ["buffer_size=100000"]
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--algo", choices=["tdmpc2", "sac"], required=True)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--steps", type=int, default=20_000)
@@ -36,22 +43,47 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=2000)
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--no-early-stop", action="store_true")
+    p.add_argument("--device", default="cpu", help="torch device of the networks")
+    p.add_argument("--num-envs", type=int, default=1)
+    p.add_argument("--checkpoint-every", type=int, default=0)
+    p.add_argument("--set", action="append", default=[], help="extra config overrides")
     p.add_argument("--out", default="runs/pendulum")
     args = p.parse_args()
     out = Path(args.out)
     results_file = out / "results.json"
     for seed in args.seeds:
         run_dir = out / f"{args.algo}-seed{seed}"
-        argv = ["--algo", args.algo, "--env", "Pendulum-v1", "--steps", str(args.steps),
-                "--seed", str(seed), "--out", str(run_dir), "--eval-every", str(args.eval_every),
-                "--eval-episodes", "10", "--threads", str(args.threads)]
+        argv = [
+            "--algo",
+            args.algo,
+            "--env",
+            "Pendulum-v1",
+            "--steps",
+            str(args.steps),
+            "--seed",
+            str(seed),
+            "--out",
+            str(run_dir),
+            "--eval-every",
+            str(args.eval_every),
+            "--eval-episodes",
+            "10",
+            "--threads",
+            str(args.threads),
+            "--device",
+            args.device,
+        ]
         if not args.no_early_stop:
             argv += ["--stop-at-return", str(args.threshold)]
-        for kv in TDMPC2_CPU if args.algo == "tdmpc2" else SAC_CPU:
+        for kv in (TDMPC2_CPU if args.algo == "tdmpc2" else SAC_CPU) + args.set:
             argv += ["--set", kv]
         summary = train_main(argv)
-        summary["passed"] = bool(summary["best_eval_return"] is not None
-                                 and summary["best_eval_return"] > args.threshold)
+        summary["device"] = args.device
+        summary["num_envs"] = args.num_envs
+        summary["overrides"] = args.set
+        summary["passed"] = bool(
+            summary["best_eval_return"] is not None and summary["best_eval_return"] > args.threshold
+        )
         results = json.loads(results_file.read_text()) if results_file.exists() else []
         results = [r for r in results if (r["algo"], r["seed"]) != (args.algo, seed)] + [summary]
         results_file.write_text(json.dumps(results, indent=1))

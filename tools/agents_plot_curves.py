@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Plot learning curves written by `python -m endonav.agents.train` (curve.json files).
 
-    python tools/agents_plot_curves.py runs/pendulum/*/curve.json --out pendulum.png --threshold -200
+python tools/agents_plot_curves.py runs/pendulum/*/curve.json --out pendulum.png --threshold -200
 """
 
 from __future__ import annotations
@@ -30,11 +30,23 @@ def main() -> None:
         rows = [r for r in run["curve"] if "eval_return" in r]
         steps = [r["step"] for r in rows]
         ret = [r["eval_return"] for r in rows]
-        ax.plot(steps, ret, marker="o", ms=3, color=colours.get(run["algo"]),
-                label=f"{run['algo']} seed {run['seed']}", alpha=0.85)
+        ax.plot(
+            steps,
+            ret,
+            marker="o",
+            ms=3,
+            color=colours.get(run["algo"]),
+            label=f"{run['algo']} seed {run['seed']}",
+            alpha=0.85,
+        )
         train = [r for r in run["curve"] if "train_return" in r]
-        ax.plot([r["step"] for r in train], [r["train_return"] for r in train], lw=0.6,
-                color=colours.get(run["algo"]), alpha=0.25)
+        ax.plot(
+            [r["step"] for r in train],
+            [r["train_return"] for r in train],
+            lw=0.6,
+            color=colours.get(run["algo"]),
+            alpha=0.25,
+        )
     if args.threshold is not None:
         ax.axhline(args.threshold, color="k", ls="--", lw=1, label=f"threshold {args.threshold:g}")
     ax.set_xlabel("environment steps")

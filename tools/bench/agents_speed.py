@@ -33,8 +33,12 @@ OBS, ACT, EP_LEN = 18, 4, 200
 
 def card_name() -> str:
     try:
-        return subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
-                              capture_output=True, text=True, check=True).stdout.strip()
+        return subprocess.run(
+            ["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return torch.cuda.get_device_name() if torch.cuda.is_available() else platform.processor()
 
@@ -50,8 +54,14 @@ def synthetic_buffer(n: int, device) -> ReplayBuffer:
     envs = 50
     for _ in range(n // envs):
         o = rng.normal(size=(envs, OBS)).astype(np.float32)
-        buf.add(o, rng.uniform(-1, 1, (envs, ACT)), rng.normal(size=envs), o,
-                np.zeros(envs, bool), np.zeros(envs, bool))
+        buf.add(
+            o,
+            rng.uniform(-1, 1, (envs, ACT)),
+            rng.normal(size=envs),
+            o,
+            np.zeros(envs, bool),
+            np.zeros(envs, bool),
+        )
         if buf._stage_len.max() == EP_LEN:
             buf.flush()
     return buf
@@ -69,8 +79,13 @@ def bench_updates(cfg, buf, device, warmup, iters):
         out = agent.update(buf)
     sync(device)
     dt = time.perf_counter() - t0
-    return {"updates_per_s": iters / dt, "warmup_s": warm_s, "iters": iters,
-            "total_loss": float(out["total_loss"]), "params": agent.model.total_params}
+    return {
+        "updates_per_s": iters / dt,
+        "warmup_s": warm_s,
+        "iters": iters,
+        "total_loss": float(out["total_loss"]),
+        "params": agent.model.total_params,
+    }
 
 
 def bench_mppi(cfg, device, num_envs, iters):
@@ -86,8 +101,11 @@ def bench_mppi(cfg, device, num_envs, iters):
     for _ in range(iters):
         agent.act(obs, first, state)
     sync(device)
-    return {"num_envs": num_envs, "ms_per_control_step": 1e3 * (time.perf_counter() - t0) / iters,
-            "mean_horizon": float(state.last_horizon.float().mean())}
+    return {
+        "num_envs": num_envs,
+        "ms_per_control_step": 1e3 * (time.perf_counter() - t0) / iters,
+        "mean_horizon": float(state.last_horizon.float().mean()),
+    }
 
 
 def bench_loop(cfg, device, steps):
@@ -113,8 +131,9 @@ def bench_loop(cfg, device, steps):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--out", default="agents_speed.json")
     p.add_argument("--budget", type=float, default=300.0, help="seconds for everything")
     p.add_argument("--iters", type=int, default=200)
@@ -136,24 +155,38 @@ def main() -> None:
     base = TDMPC2Config()  # the paper's 5M model, batch 1024, horizon 3, LSTM embedder
     iters, warm = args.iters, 20
     if args.quick:
-        base = base.replace(enc_dim=32, mlp_dim=32, latent_dim=32, batch_size=32,
-                            num_samples=64, num_elites=8, num_pi_trajs=4)
+        base = base.replace(
+            enc_dim=32,
+            mlp_dim=32,
+            latent_dim=32,
+            batch_size=32,
+            num_samples=64,
+            num_elites=8,
+            num_pi_trajs=4,
+        )
         iters, warm = 5, 2
     buf = synthetic_buffer(20_000, device)
     ups = res["sections"].setdefault("updates", {})
-    variants = [("eager_fp32_lstm", {}, "highest"),
-                ("eager_fp32_nolstm", {"lstm_dim": 0}, "highest"),
-                ("eager_tf32_lstm", {}, "high"),
-                ("compile_cudagraphs_tf32_lstm", {"compile": True}, "high"),
-                ("compile_cudagraphs_fp32_lstm", {"compile": True}, "highest")]
-    for name, change, precision in variants:
-        if left() < 60:
+    variants = [
+        ("eager_fp32_lstm", {}, "highest"),
+        ("eager_tf32_lstm", {}, "high"),
+        ("compile_cudagraphs_tf32_lstm", {"compile": True}, "high"),
+        ("eager_tf32_nolstm", {"lstm_dim": 0}, "high"),
+        ("compile_cudagraphs_fp32_lstm", {"compile": True}, "highest"),
+    ]
+    for i, (name, change, precision) in enumerate(variants):
+        if left() < (150 if i < 3 else 200):  # leave time for MPPI and the loop
             ups[name] = "skipped (time budget)"
             continue
         torch.set_float32_matmul_precision(precision)
         try:
-            ups[name] = bench_updates(base.replace(**change), buf, device,
-                                      warm * (5 if change.get("compile") else 1), iters)
+            ups[name] = bench_updates(
+                base.replace(**change),
+                buf,
+                device,
+                warm * (5 if change.get("compile") else 1),
+                iters,
+            )
         except Exception as err:  # report and carry on with the rest
             ups[name] = f"failed: {type(err).__name__}: {str(err)[:300]}"
         save()

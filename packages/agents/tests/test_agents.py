@@ -18,14 +18,25 @@ def random_buffer(obs_dim=3, action_dim=2, episodes=6, length=25, envs=2, task=F
         a = rng.uniform(-1, 1, (envs, action_dim))
         reward = np.tanh(obs[:, 0] + a[:, 0])  # a learnable reward
         end = np.full(envs, (t + 1) % length == 0)
-        buf.add(obs, a, reward, obs + 0.1 * a.sum(-1, keepdims=True), np.zeros(envs, bool), end,
-                task_id=(np.arange(envs) if task else None))
+        buf.add(
+            obs,
+            a,
+            reward,
+            obs + 0.1 * a.sum(-1, keepdims=True),
+            np.zeros(envs, bool),
+            end,
+            task_id=(np.arange(envs) if task else None),
+        )
     return buf
 
 
 def test_tdmpc2_acts_on_a_batch_of_envs_with_a_horizon_per_env():
-    agent = TDMPC2(tiny_tdmpc2(adaptive_horizon=True, horizon_max=6, lstm_dim=8, lstm_window=3),
-                   obs_dim=3, action_dim=2, episode_length=100)
+    agent = TDMPC2(
+        tiny_tdmpc2(adaptive_horizon=True, horizon_max=6, lstm_dim=8, lstm_window=3),
+        obs_dim=3,
+        action_dim=2,
+        episode_length=100,
+    )
     state = agent.new_acting_state(4)
     obs = np.random.default_rng(0).normal(size=(4, 3))
     a = agent.act(obs, np.ones(4, bool), state)
@@ -41,8 +52,7 @@ def test_tdmpc2_acts_on_a_batch_of_envs_with_a_horizon_per_env():
 
 def test_tdmpc2_world_model_loss_falls_on_a_fixed_dataset():
     torch.manual_seed(0)
-    agent = TDMPC2(tiny_tdmpc2(lr=3e-3, batch_size=64), obs_dim=3, action_dim=2,
-                   episode_length=25)
+    agent = TDMPC2(tiny_tdmpc2(lr=3e-3, batch_size=64), obs_dim=3, action_dim=2, episode_length=25)
     buf = random_buffer()
     first = agent.update(buf)
     for _ in range(60):
@@ -53,8 +63,12 @@ def test_tdmpc2_world_model_loss_falls_on_a_fixed_dataset():
 
 
 def test_multitask_tdmpc2_updates_with_task_ids_and_lstm():
-    agent = TDMPC2(tiny_tdmpc2(num_tasks=2, lstm_dim=8, lstm_window=4), obs_dim=3,
-                   action_dim=2, episode_length=25)
+    agent = TDMPC2(
+        tiny_tdmpc2(num_tasks=2, lstm_dim=8, lstm_window=4),
+        obs_dim=3,
+        action_dim=2,
+        episode_length=25,
+    )
     emb = agent.model._task_emb.weight.detach().clone()
     out = agent.update(random_buffer(task=True))
     assert np.isfinite(float(out["total_loss"]))
@@ -85,8 +99,9 @@ def test_sac_lstm_window_resets_at_episode_start():
 
 def test_sac_critic_fits_the_rewards_of_a_fixed_dataset():
     torch.manual_seed(0)
-    agent = SAC(tiny_sac(gamma=0.0, batch_size=64, q_lr=3e-3), obs_dim=3, action_dim=2,
-                episode_length=25)
+    agent = SAC(
+        tiny_sac(gamma=0.0, batch_size=64, q_lr=3e-3), obs_dim=3, action_dim=2, episode_length=25
+    )
     buf = random_buffer()
     first = float(agent.update(buf)["q_loss"])
     for _ in range(80):

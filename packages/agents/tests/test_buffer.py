@@ -22,9 +22,15 @@ def collect(buf: ReplayBuffer, steps: int, offset: float = 0.0, task: int = 0) -
         nxt = obs.copy()
         nxt[:, 2] += 1
         end = t + 1 == np.array(EP_LEN)
-        buf.add(obs, obs[:, 2:3] / 10, obs[:, 2] + offset, nxt,
-                terminated=end & (np.arange(E) == 2), truncated=end & (np.arange(E) != 2),
-                task_id=np.full(E, task))
+        buf.add(
+            obs,
+            obs[:, 2:3] / 10,
+            obs[:, 2] + offset,
+            nxt,
+            terminated=end & (np.arange(E) == 2),
+            truncated=end & (np.arange(E) != 2),
+            task_id=np.full(E, task),
+        )
         t = np.where(end, 0, t + 1)
         episode += end
 
@@ -143,13 +149,28 @@ def test_fuse_holds_every_parent_transition_exactly_once_with_provenance(tmp_pat
     assert fused.size == sum(p.size for p in parents)
     src = np.array(fused.sources)[fused.column("source")]
     keys = Counter(zip(src, fused.column("serial"), strict=True))
-    expected = Counter(k for p in parents for k in zip(
-        np.array(p.sources)[p.column("source")], p.column("serial"), strict=True))
+    expected = Counter(
+        k
+        for p in parents
+        for k in zip(np.array(p.sources)[p.column("source")], p.column("serial"), strict=True)
+    )
     assert keys == expected and max(keys.values()) == 1  # each transition exactly once
     # rows are the parents' rows, field by field
     by_key = {(p.uuid, s): (p, i) for p in parents for i, s in enumerate(p.column("serial"))}
-    cols = {k: fused.column(k) for k in ("obs", "action", "reward", "next_obs", "task_id",
-                                          "terminated", "truncated", "env_id", "step")}
+    cols = {
+        k: fused.column(k)
+        for k in (
+            "obs",
+            "action",
+            "reward",
+            "next_obs",
+            "task_id",
+            "terminated",
+            "truncated",
+            "env_id",
+            "step",
+        )
+    }
     for j, key in enumerate(zip(src, fused.column("serial"), strict=True)):
         p, i = by_key[key]
         for k, v in cols.items():
@@ -158,7 +179,10 @@ def test_fuse_holds_every_parent_transition_exactly_once_with_provenance(tmp_pat
     b = fused.sample(400, horizon=2)
     obs = b.obs.numpy()
     assert (obs[..., 3] == obs[0, :, 3]).all() and (np.diff(obs[..., 2], axis=0) == 1).all()
-    assert json.loads((tmp_path / "f" / "manifest.json").read_text())["fused_from"][1] == parents[2].uuid
+    assert (
+        json.loads((tmp_path / "f" / "manifest.json").read_text())["fused_from"][1]
+        == parents[2].uuid
+    )
     # the fused buffer initialises a new agent's replay: new episodes are recorded as its own
     collect(fused, 5, offset=9.0)
     assert fused.sources[fused.column("source")[-1]] == fused.uuid

@@ -41,8 +41,9 @@ def test_mppi_return_uses_each_environments_own_horizon():
 def test_one_mppi_iteration_matches_the_hand_computation():
     actions = torch.tensor([0.1, 0.5, -0.3, 0.9]).view(1, 4, 1, 1)
     G = torch.tensor([[1.0, 3.0, 2.0, 0.0]])
-    mean, std, elite, w = mppi_update(G, actions, num_elites=2, temperature=1.0,
-                                      min_std=0.05, max_std=2.0)
+    mean, std, elite, w = mppi_update(
+        G, actions, num_elites=2, temperature=1.0, min_std=0.05, max_std=2.0
+    )
     # elites are candidates 1 (G=3) and 2 (G=2); s = (e^0, e^-1); w = s / sum(s)
     w1, w2 = 1 / (1 + math.exp(-1)), math.exp(-1) / (1 + math.exp(-1))
     mu = w1 * 0.5 + w2 * -0.3
@@ -85,12 +86,28 @@ class QuadraticRewardModel(LinearToyModel):
 
 
 def test_mppi_converges_to_the_best_action_for_every_environment():
-    cfg = TDMPC2Config(num_samples=256, num_elites=32, num_pi_trajs=4, iterations=6, horizon=2,
-                       adaptive_horizon=True, horizon_max=4, latent_dim=8)
+    cfg = TDMPC2Config(
+        num_samples=256,
+        num_elites=32,
+        num_pi_trajs=4,
+        iterations=6,
+        horizon=2,
+        adaptive_horizon=True,
+        horizon_max=4,
+        latent_dim=8,
+    )
     E = 3
     horizon = torch.tensor([2, 3, 4])
-    res = plan(QuadraticRewardModel(), torch.zeros(E, 1), horizon, torch.zeros(E, 4, 1),
-               torch.ones(E, dtype=torch.bool), cfg, discount=0.9, eval_mode=True)
+    res = plan(
+        QuadraticRewardModel(),
+        torch.zeros(E, 1),
+        horizon,
+        torch.zeros(E, 4, 1),
+        torch.ones(E, dtype=torch.bool),
+        cfg,
+        discount=0.9,
+        eval_mode=True,
+    )
     assert res.action.shape == (E, 1)
     assert torch.allclose(res.action, torch.full((E, 1), 0.5), atol=0.05)
     # mean and std are zero past each environment's own horizon

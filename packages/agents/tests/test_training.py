@@ -33,8 +33,13 @@ def test_state_files_round_trip_nested_optimiser_state(tmp_path):
     opt = torch.optim.Adam(p.parameters())
     p(torch.ones(1, 3)).sum().backward()
     opt.step()
-    tree = {"optim": opt.state_dict(), "rng": torch.get_rng_state(), "n": 3, "name": "x",
-            "nested": [1.5, None, {"deep": torch.arange(4)}]}
+    tree = {
+        "optim": opt.state_dict(),
+        "rng": torch.get_rng_state(),
+        "n": 3,
+        "name": "x",
+        "nested": [1.5, None, {"deep": torch.arange(4)}],
+    }
     save_state(tmp_path / "s", tree)
     back = load_state(tmp_path / "s")
     assert dict(flat(back)).keys() == dict(flat(tree)).keys()
@@ -42,7 +47,10 @@ def test_state_files_round_trip_nested_optimiser_state(tmp_path):
         assert torch.equal(a, b) if isinstance(a, torch.Tensor) else a == b, k
     opt2 = torch.optim.Adam(torch.nn.Linear(3, 2).parameters())
     opt2.load_state_dict(back["optim"])  # int-keyed optimiser state survives
-    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["state.json", "tensors.safetensors"]
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == [
+        "state.json",
+        "tensors.safetensors",
+    ]
     (tmp_path / "s" / "state.json").write_text("[")
     with pytest.raises(CheckpointError, match=r"state\.json"):
         load_state(tmp_path / "s")
@@ -53,8 +61,18 @@ def test_resumed_training_is_bit_identical(tmp_path, algo):
     cfg = tiny_tdmpc2() if algo == "tdmpc2" else tiny_sac()
 
     def trainer(out):
-        return Trainer(algo, "Pendulum-v1", seed=3, out=out, num_envs=2, cfg=cfg, eval_every=40,
-                       eval_episodes=2, log=lambda *a: None, env_kwargs=ENV)
+        return Trainer(
+            algo,
+            "Pendulum-v1",
+            seed=3,
+            out=out,
+            num_envs=2,
+            cfg=cfg,
+            eval_every=40,
+            eval_episodes=2,
+            log=lambda *a: None,
+            env_kwargs=ENV,
+        )
 
     straight = trainer(tmp_path / "a")
     straight.run(120)
@@ -75,25 +93,65 @@ def test_resumed_training_is_bit_identical(tmp_path, algo):
 
 
 def test_checkpoint_of_another_run_is_refused(tmp_path):
-    t = Trainer("sac", "Pendulum-v1", 0, tmp_path, cfg=tiny_sac(), eval_episodes=1,
-                log=lambda *a: None, env_kwargs=ENV)
+    t = Trainer(
+        "sac",
+        "Pendulum-v1",
+        0,
+        tmp_path,
+        cfg=tiny_sac(),
+        eval_episodes=1,
+        log=lambda *a: None,
+        env_kwargs=ENV,
+    )
     t.save_checkpoint()
-    other = Trainer("sac", "Pendulum-v1", 0, tmp_path, cfg=tiny_sac(batch_size=8),
-                    eval_episodes=1, log=lambda *a: None, env_kwargs=ENV)
+    other = Trainer(
+        "sac",
+        "Pendulum-v1",
+        0,
+        tmp_path,
+        cfg=tiny_sac(batch_size=8),
+        eval_episodes=1,
+        log=lambda *a: None,
+        env_kwargs=ENV,
+    )
     with pytest.raises(CheckpointError, match="config differs"):
         other.load_checkpoint(tmp_path / "checkpoint")
 
 
 def test_command_line_writes_curve_checkpoint_and_buffer_and_resumes(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["--algo", "sac", "--env", "Pendulum-v1", "--seed", "1", "--out", str(out),
-            "--eval-every", "200", "--eval-episodes", "2", "--set", "learning_starts=100",
-            "--set", "batch_size=16", "--set", "hidden_dims=[16,16]", "--set", "lstm_dim=4"]
+    args = [
+        "--algo",
+        "sac",
+        "--env",
+        "Pendulum-v1",
+        "--seed",
+        "1",
+        "--out",
+        str(out),
+        "--eval-every",
+        "200",
+        "--eval-episodes",
+        "2",
+        "--set",
+        "learning_starts=100",
+        "--set",
+        "batch_size=16",
+        "--set",
+        "hidden_dims=[16,16]",
+        "--set",
+        "lstm_dim=4",
+    ]
     main([*args, "--steps", "200"])
     rows = list(csv.DictReader(open(out / "curve.csv")))
     assert [r["step"] for r in rows if r["eval_return"]] == ["0", "200"]
-    assert {p.name for p in out.iterdir()} >= {"curve.csv", "curve.json", "checkpoint",
-                                               "buffer", "summary.json"}
+    assert {p.name for p in out.iterdir()} >= {
+        "curve.csv",
+        "curve.json",
+        "checkpoint",
+        "buffer",
+        "summary.json",
+    }
     summary = main([*args, "--steps", "400", "--resume"])
     assert summary["steps"] == 400
     curve = json.loads((out / "curve.json").read_text())["curve"]
@@ -103,12 +161,42 @@ def test_command_line_writes_curve_checkpoint_and_buffer_and_resumes(tmp_path, c
 
 def test_command_line_trains_tdmpc2(tmp_path):
     out = tmp_path / "td"
-    summary = main(["--algo", "tdmpc2", "--steps", "200", "--out", str(out), "--eval-every",
-                    "1000", "--eval-episodes", "1", "--set", "seed_steps=150", "--set",
-                    "enc_dim=16", "--set", "mlp_dim=16", "--set", "latent_dim=16", "--set",
-                    "batch_size=8", "--set", "num_samples=16", "--set", "num_elites=4",
-                    "--set", "num_pi_trajs=2", "--set", "iterations=1", "--set", "lstm_dim=4",
-                    "--set", "adaptive_horizon=true"])
+    summary = main(
+        [
+            "--algo",
+            "tdmpc2",
+            "--steps",
+            "200",
+            "--out",
+            str(out),
+            "--eval-every",
+            "1000",
+            "--eval-episodes",
+            "1",
+            "--set",
+            "seed_steps=150",
+            "--set",
+            "enc_dim=16",
+            "--set",
+            "mlp_dim=16",
+            "--set",
+            "latent_dim=16",
+            "--set",
+            "batch_size=8",
+            "--set",
+            "num_samples=16",
+            "--set",
+            "num_elites=4",
+            "--set",
+            "num_pi_trajs=2",
+            "--set",
+            "iterations=1",
+            "--set",
+            "lstm_dim=4",
+            "--set",
+            "adaptive_horizon=true",
+        ]
+    )
     assert summary["steps"] == 200
     curve = json.loads((out / "curve.json").read_text())
     assert curve["config"]["adaptive_horizon"] is True

@@ -11,8 +11,23 @@ from .tdmpc2 import TDMPC2
 from .world_model import WorldModel
 
 __all__ = [
-    "MODEL_SIZES", "SAC", "TDMPC2", "BufferFileError", "CheckpointError", "ReplayBuffer",
-    "SACConfig", "SequenceBatch", "TDMPC2Config", "WorldModel", "adaptive_horizon", "fuse",
-    "load_state", "mppi_return", "mppi_update", "plan", "read_manifest", "save_state",
+    "MODEL_SIZES",
+    "SAC",
+    "TDMPC2",
+    "BufferFileError",
+    "CheckpointError",
+    "ReplayBuffer",
+    "SACConfig",
+    "SequenceBatch",
+    "TDMPC2Config",
+    "WorldModel",
+    "adaptive_horizon",
+    "fuse",
+    "load_state",
+    "mppi_return",
+    "mppi_update",
+    "plan",
+    "read_manifest",
+    "save_state",
     "sigma_bar_of",
 ]

@@ -96,8 +96,15 @@ def choose_storage_device(nbytes: int) -> torch.device:
 
 
 class ReplayBuffer:
-    def __init__(self, obs_dim: int, action_dim: int, capacity: int, device: str | torch.device =
-                 "cpu", seed: int = 0, uuid: str | None = None):
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        capacity: int,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        uuid: str | None = None,
+    ):
         if capacity <= 0:
             raise ValueError("capacity must be positive")
         self.obs_dim, self.action_dim, self.capacity = obs_dim, action_dim, int(capacity)
@@ -107,8 +114,9 @@ class ReplayBuffer:
         self.device = torch.device(device)
         pin = self.device.type == "cpu" and torch.cuda.is_available()
         self.data = {
-            k: torch.zeros((self.capacity, *shape), dtype=_TORCH[dt], device=self.device,
-                           pin_memory=pin)
+            k: torch.zeros(
+                (self.capacity, *shape), dtype=_TORCH[dt], device=self.device, pin_memory=pin
+            )
             for k, (dt, shape) in self.spec.items()
         }
         self.size = 0  # committed transitions held
@@ -126,14 +134,16 @@ class ReplayBuffer:
 
     @property
     def nbytes_per_transition(self) -> int:
-        return sum(int(np.dtype(dt).itemsize * np.prod(s, dtype=np.int64)) for dt, s in self.spec.values())
+        return sum(
+            int(np.dtype(dt).itemsize * np.prod(s, dtype=np.int64)) for dt, s in self.spec.values()
+        )
 
     def __len__(self) -> int:
         return self.size
 
     # --- writing ---------------------------------------------------------------------------
     def _ensure_stage(self, num_envs: int, length: int) -> None:
-        cur_e, cur_l = (self._stage["obs"].shape[:2] if self._stage else (0, 0))
+        cur_e, cur_l = self._stage["obs"].shape[:2] if self._stage else (0, 0)
         if num_envs <= cur_e and length <= cur_l:
             return
         new_e, new_l = max(num_envs, cur_e), max(length, 2 * cur_l, 16)
@@ -154,9 +164,15 @@ class ReplayBuffer:
         n = obs.shape[0]
         self._ensure_stage(n, int(self._stage_len[:n].max(initial=0)) + 1)
         rows, cols = np.arange(n), self._stage_len[:n]
-        values = {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
-                  "terminated": terminated, "truncated": truncated,
-                  "task_id": np.zeros(n, np.int32) if task_id is None else task_id}
+        values = {
+            "obs": obs,
+            "action": action,
+            "reward": reward,
+            "next_obs": next_obs,
+            "terminated": terminated,
+            "truncated": truncated,
+            "task_id": np.zeros(n, np.int32) if task_id is None else task_id,
+        }
         for k, v in values.items():
             self._stage[k][rows, cols] = np.asarray(v).reshape(self._stage[k][rows, cols].shape)
         self._stage_len[:n] += 1
@@ -191,7 +207,7 @@ class ReplayBuffer:
         self._host_episode[rows], self._host_step[rows] = block["episode"], block["step"]
         for k, v in block.items():
             t = torch.from_numpy(np.ascontiguousarray(v))
-            self.data[k][self.head: self.head + first] = t[:first]
+            self.data[k][self.head : self.head + first] = t[:first]
             if first < n:  # wrap around the ring
                 self.data[k][: n - first] = t[first:]
         self.head = (self.head + n) % self.capacity
@@ -228,7 +244,8 @@ class ReplayBuffer:
             k = torch.arange(1, history + 1, device=dev)
             prev = (i[:, None] - k) % C
             same = (d["episode"][prev] == d["episode"][i][:, None]) & (
-                d["step"][prev] == d["step"][i][:, None] - k)
+                d["step"][prev] == d["step"][i][:, None] - k
+            )
             hl = torch.cumprod(same.long(), dim=1).sum(1)
         T = history + horizon + 1
         j = torch.arange(T, device=dev)
@@ -241,8 +258,12 @@ class ReplayBuffer:
         return SequenceBatch(
             obs_seq=obs_seq,
             pos=hl[:, None] + torch.arange(horizon + 1, device=dev),
-            action=d["action"][steps], reward=d["reward"][steps],
-            terminated=d["terminated"][steps], task=d["task_id"][i].long(), index=i)
+            action=d["action"][steps],
+            reward=d["reward"][steps],
+            terminated=d["terminated"][steps],
+            task=d["task_id"][i].long(),
+            index=i,
+        )
 
     # --- state -----------------------------------------------------------------------------
     def ordered_rows(self) -> np.ndarray:
@@ -261,14 +282,16 @@ class ReplayBuffer:
         with _atomic_dir(path) as tmp:
             writer = _ChunkWriter(tmp, self.spec, chunk_size)
             for a in range(0, len(rows), chunk_size):
-                r = torch.from_numpy(rows[a: a + chunk_size]).to(self.device)
+                r = torch.from_numpy(rows[a : a + chunk_size]).to(self.device)
                 writer.write({k: v[r].cpu().numpy() for k, v in self.data.items()})
             manifest = self._manifest_base(writer.finish())
             stage = {}
             if self._stage and self._stage_len.any():
                 L = int(self._stage_len.max())
-                for k, v in {**{k: v[:, :L] for k, v in self._stage.items()},
-                             "length": self._stage_len}.items():
+                for k, v in {
+                    **{k: v[:, :L] for k, v in self._stage.items()},
+                    "length": self._stage_len,
+                }.items():
                     stage[k] = _write_npy(tmp / f"staging-{k}.npy", np.ascontiguousarray(v))
             manifest["staging"] = stage
             manifest["rng"] = self.rng.bit_generator.state
@@ -277,19 +300,30 @@ class ReplayBuffer:
 
     def _manifest_base(self, chunks: list[dict]) -> dict:
         return {
-            "format": FORMAT, "version": VERSION, "uuid": self.uuid,
-            "num_transitions": self.size, "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim, "capacity": self.capacity, "head": self.head,
-            "next_episode": self.next_episode, "next_serial": self.next_serial,
+            "format": FORMAT,
+            "version": VERSION,
+            "uuid": self.uuid,
+            "num_transitions": self.size,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "capacity": self.capacity,
+            "head": self.head,
+            "next_episode": self.next_episode,
+            "next_serial": self.next_serial,
             "sources": self.sources,
             "fields": {k: {"dtype": dt, "shape": list(s)} for k, (dt, s) in self.spec.items()},
             "chunks": chunks,
         }
 
     @classmethod
-    def load(cls, path: str | os.PathLike, capacity: int | None = None,
-             device: str | torch.device = "cpu", seed: int | None = None,
-             verify: bool = True) -> ReplayBuffer:
+    def load(
+        cls,
+        path: str | os.PathLike,
+        capacity: int | None = None,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        verify: bool = True,
+    ) -> ReplayBuffer:
         """Read a saved (or fused) buffer, streaming one chunk at a time into storage.
 
         capacity defaults to the saved one (or the number of transitions, if larger). With the
@@ -311,14 +345,17 @@ class ReplayBuffer:
         for field, start, arr in iter_chunks(path, m, verify=verify):
             rows = (offset + start + np.arange(len(arr))) % capacity
             buf.data[field][torch.from_numpy(rows).to(buf.device)] = torch.from_numpy(
-                np.array(arr)).to(buf.device)
+                np.array(arr)
+            ).to(buf.device)
         buf.size, buf.head = n, (offset + n) % capacity
         buf._host_episode[:] = buf.data["episode"].cpu().numpy()
         buf._host_step[:] = buf.data["step"].cpu().numpy()
-        buf._host_episode[buf.size:] = -1
+        buf._host_episode[buf.size :] = -1
         if m.get("staging"):
-            st = {k: _read_npy(path, path / f"staging-{k}.npy", info, verify)
-                  for k, info in m["staging"].items()}
+            st = {
+                k: _read_npy(path, path / f"staging-{k}.npy", info, verify)
+                for k, info in m["staging"].items()
+            }
             buf._stage_len = st.pop("length").astype(np.int64)
             E = len(buf._stage_len)
             buf._ensure_stage(E, max(16, max(a.shape[1] for a in st.values())))
@@ -330,8 +367,12 @@ class ReplayBuffer:
 
 
 # --- fusion ---------------------------------------------------------------------------------
-def fuse(parents: Sequence[str | os.PathLike], out: str | os.PathLike,
-         chunk_size: int = DEFAULT_CHUNK, verify: bool = True) -> Path:
+def fuse(
+    parents: Sequence[str | os.PathLike],
+    out: str | os.PathLike,
+    chunk_size: int = DEFAULT_CHUNK,
+    verify: bool = True,
+) -> Path:
     """Multiset union of saved buffers (PEF), streamed from disk one chunk at a time.
 
     Every committed transition of every parent appears exactly once in `out`, in parent order;
@@ -346,8 +387,10 @@ def fuse(parents: Sequence[str | os.PathLike], out: str | os.PathLike,
     m0 = manifests[0]
     for p, m in zip(parents, manifests, strict=True):
         if m["fields"] != m0["fields"]:
-            raise BufferFileError(f"{p}: fields {m['fields']} differ from {parents[0]}'s "
-                                  f"{m0['fields']}; buffers of different spaces cannot be fused")
+            raise BufferFileError(
+                f"{p}: fields {m['fields']} differ from {parents[0]}'s "
+                f"{m0['fields']}; buffers of different spaces cannot be fused"
+            )
     sources: list[str] = []
     for m in manifests:
         sources += [s for s in m["sources"] if s not in sources]
@@ -371,11 +414,21 @@ def fuse(parents: Sequence[str | os.PathLike], out: str | os.PathLike,
         chunks = writer.finish()
         total = sum(m["num_transitions"] for m in manifests)
         manifest = {
-            "format": FORMAT, "version": VERSION, "uuid": fused_uuid,
-            "num_transitions": total, "obs_dim": m0["obs_dim"], "action_dim": m0["action_dim"],
-            "capacity": total, "head": 0, "next_episode": episode_offset,
-            "next_serial": 0, "sources": sources, "fields": m0["fields"], "chunks": chunks,
-            "staging": {}, "fused_from": [m["uuid"] for m in manifests],
+            "format": FORMAT,
+            "version": VERSION,
+            "uuid": fused_uuid,
+            "num_transitions": total,
+            "obs_dim": m0["obs_dim"],
+            "action_dim": m0["action_dim"],
+            "capacity": total,
+            "head": 0,
+            "next_episode": episode_offset,
+            "next_serial": 0,
+            "sources": sources,
+            "fields": m0["fields"],
+            "chunks": chunks,
+            "staging": {},
+            "fused_from": [m["uuid"] for m in manifests],
         }
         _write_json(tmp / "manifest.json", manifest)
     return out
@@ -424,8 +477,12 @@ def _write_npy(path: Path, arr: np.ndarray) -> dict:
         np.lib.format.write_array(f, arr, allow_pickle=False)
         f.flush()
         os.fsync(f.fileno())
-    return {"file": path.name, "sha256": _sha256(path), "shape": list(arr.shape),
-            "dtype": str(arr.dtype)}
+    return {
+        "file": path.name,
+        "sha256": _sha256(path),
+        "shape": list(arr.shape),
+        "dtype": str(arr.dtype),
+    }
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -445,8 +502,10 @@ def _read_npy(root: Path, file: Path, info: dict, verify: bool, mmap: bool = Fal
     except Exception as err:  # numpy's message names no file
         raise BufferFileError(f"{file}: not a readable .npy array ({err})") from None
     if list(arr.shape) != list(info["shape"]) or str(arr.dtype) != info["dtype"]:
-        raise BufferFileError(f"{file}: holds {arr.dtype}{list(arr.shape)}, manifest says "
-                              f"{info['dtype']}{info['shape']}")
+        raise BufferFileError(
+            f"{file}: holds {arr.dtype}{list(arr.shape)}, manifest says "
+            f"{info['dtype']}{info['shape']}"
+        )
     return arr
 
 
@@ -473,12 +532,15 @@ def read_manifest(path: str | os.PathLike) -> dict:
         covered = 0
         for start, count in spans:
             if start != covered:
-                raise BufferFileError(f"{mf}: chunks of field {field!r} do not cover "
-                                      f"transitions {covered}..{start} contiguously")
+                raise BufferFileError(
+                    f"{mf}: chunks of field {field!r} do not cover "
+                    f"transitions {covered}..{start} contiguously"
+                )
             covered += count
         if covered != n:
-            raise BufferFileError(f"{mf}: field {field!r} has {covered} transitions, "
-                                  f"manifest says {n}")
+            raise BufferFileError(
+                f"{mf}: field {field!r} has {covered} transitions, manifest says {n}"
+            )
     return m
 
 
@@ -523,8 +585,15 @@ class _ChunkWriter:
         data = np.concatenate(self.pending[field])
         k = sum(1 for c in self.chunks if c["field"] == field)
         info = _write_npy(self.root / f"{field}-{k:06d}.npy", data)
-        self.chunks.append({"field": field, "file": info["file"], "start": self.written[field],
-                            "count": len(data), "sha256": info["sha256"]})
+        self.chunks.append(
+            {
+                "field": field,
+                "file": info["file"],
+                "start": self.written[field],
+                "count": len(data),
+                "sha256": info["sha256"],
+            }
+        )
         self.written[field] += len(data)
         self.pending[field], self.pending_rows[field] = [], 0
 

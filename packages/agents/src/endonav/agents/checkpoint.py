@@ -32,7 +32,9 @@ def _flatten(obj: Any, key: str, tensors: dict[str, torch.Tensor]) -> Any:
         tensors[key] = obj.detach().cpu().clone().contiguous()
         return {"__tensor__": key}
     if isinstance(obj, dict):
-        items = [[type(k).__name__, str(k), _flatten(v, f"{key}/{k}", tensors)] for k, v in obj.items()]
+        items = [
+            [type(k).__name__, str(k), _flatten(v, f"{key}/{k}", tensors)] for k, v in obj.items()
+        ]
         return {"__dict__": items}
     if isinstance(obj, (list, tuple)):
         return {"__list__": [_flatten(v, f"{key}/{i}", tensors) for i, v in enumerate(obj)]}
@@ -65,8 +67,9 @@ def save_state(path: str | os.PathLike, tree: dict) -> Path:
     tmp.mkdir()
     try:
         save_file(tensors, str(tmp / "tensors.safetensors"))
-        (tmp / "state.json").write_text(json.dumps({"format": FORMAT, "version": VERSION,
-                                                    "tree": skeleton}))
+        (tmp / "state.json").write_text(
+            json.dumps({"format": FORMAT, "version": VERSION, "tree": skeleton})
+        )
         if path.exists():
             old = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
             os.replace(path, old)

@@ -26,7 +26,9 @@ class SimNorm(nn.Module):
 class NormedLinear(nn.Linear):
     """Linear -> (dropout) -> LayerNorm -> activation (Mish unless given)."""
 
-    def __init__(self, in_dim: int, out_dim: int, dropout: float = 0.0, act: nn.Module | None = None):
+    def __init__(
+        self, in_dim: int, out_dim: int, dropout: float = 0.0, act: nn.Module | None = None
+    ):
         super().__init__(in_dim, out_dim)
         self.ln = nn.LayerNorm(out_dim)
         self.act = act if act is not None else nn.Mish()
@@ -39,8 +41,13 @@ class NormedLinear(nn.Linear):
         return self.act(self.ln(x))
 
 
-def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None = None,
-        dropout: float = 0.0) -> nn.Sequential:
+def mlp(
+    in_dim: int,
+    hidden: list[int],
+    out_dim: int,
+    out_act: nn.Module | None = None,
+    dropout: float = 0.0,
+) -> nn.Sequential:
     """TD-MPC2's MLP: NormedLinear hidden layers (dropout in the first only); the last layer is
     plain Linear, or NormedLinear with `out_act` (e.g. SimNorm for latents)."""
     dims = [in_dim, *hidden]
@@ -48,7 +55,9 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int, out_act: nn.Module | None 
         NormedLinear(dims[i], dims[i + 1], dropout=dropout if i == 0 else 0.0)
         for i in range(len(hidden))
     ]
-    layers.append(NormedLinear(dims[-1], out_dim, act=out_act) if out_act else nn.Linear(dims[-1], out_dim))
+    layers.append(
+        NormedLinear(dims[-1], out_dim, act=out_act) if out_act else nn.Linear(dims[-1], out_dim)
+    )
     return nn.Sequential(*layers)
 
 
@@ -86,9 +95,18 @@ class QEnsemble(nn.Module):
     def __init__(self, num_q: int, in_dim: int, hidden: int, out_dim: int, dropout: float):
         super().__init__()
         self.num_q = num_q
-        self.l1, self.l2 = EnsembleLinear(num_q, in_dim, hidden), EnsembleLinear(num_q, hidden, hidden)
-        self.ln1_w, self.ln1_b = nn.Parameter(torch.ones(num_q, 1, hidden)), nn.Parameter(torch.zeros(num_q, 1, hidden))
-        self.ln2_w, self.ln2_b = nn.Parameter(torch.ones(num_q, 1, hidden)), nn.Parameter(torch.zeros(num_q, 1, hidden))
+        self.l1, self.l2 = (
+            EnsembleLinear(num_q, in_dim, hidden),
+            EnsembleLinear(num_q, hidden, hidden),
+        )
+        self.ln1_w, self.ln1_b = (
+            nn.Parameter(torch.ones(num_q, 1, hidden)),
+            nn.Parameter(torch.zeros(num_q, 1, hidden)),
+        )
+        self.ln2_w, self.ln2_b = (
+            nn.Parameter(torch.ones(num_q, 1, hidden)),
+            nn.Parameter(torch.zeros(num_q, 1, hidden)),
+        )
         self.head = EnsembleLinear(num_q, hidden, out_dim)
         nn.init.zeros_(self.head.weight)  # ref: Q heads start at zero
         self.dropout = dropout
@@ -100,8 +118,9 @@ class QEnsemble(nn.Module):
             w, b = w[members], b[members]
         return F.mish(F.layer_norm(x, x.shape[-1:]) * w + b)
 
-    def forward(self, x: torch.Tensor, detach: bool = False,
-                members: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, detach: bool = False, members: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """`members` (indices) evaluates only those Q-functions."""
         lead = x.shape[:-1]
         n = self.num_q if members is None else len(members)
@@ -128,7 +147,7 @@ class LSTMEmbedder(nn.Module):
             else:
                 nn.init.zeros_(p)
                 if "bias_ih" in name:
-                    p.data[hidden: 2 * hidden] = 1.0
+                    p.data[hidden : 2 * hidden] = 1.0
 
     def forward(self, seq: torch.Tensor) -> torch.Tensor:
         return self.lstm(seq)[0]

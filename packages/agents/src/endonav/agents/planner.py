@@ -30,8 +30,14 @@ class PlanResult:
     sigma_bar: torch.Tensor  # [E], eq. (sigma)
 
 
-def mppi_return(model, z: torch.Tensor, actions: torch.Tensor, horizon: torch.Tensor,
-                discount: float, task: torch.Tensor | None = None) -> torch.Tensor:
+def mppi_return(
+    model,
+    z: torch.Tensor,
+    actions: torch.Tensor,
+    horizon: torch.Tensor,
+    discount: float,
+    task: torch.Tensor | None = None,
+) -> torch.Tensor:
     """eq. (mppi_return): predicted return of each candidate sequence.
 
     z [E, N, L] start latents, actions [E, N, H, A] with H = max(horizon), horizon [E].
@@ -50,8 +56,14 @@ def mppi_return(model, z: torch.Tensor, actions: torch.Tensor, horizon: torch.Te
     return G + torch.pow(discount, horizon.to(G.dtype))[:, None] * q_terminal
 
 
-def mppi_update(G: torch.Tensor, actions: torch.Tensor, num_elites: int, temperature: float,
-                min_std: float, max_std: float):
+def mppi_update(
+    G: torch.Tensor,
+    actions: torch.Tensor,
+    num_elites: int,
+    temperature: float,
+    min_std: float,
+    max_std: float,
+):
     """eqs. (mppi_weights) and (mppi_update) for one iteration.
 
     G [E, N], actions [E, N, H, A]. Returns (mean [E, H, A], std [E, H, A], elite index
@@ -67,8 +79,9 @@ def mppi_update(G: torch.Tensor, actions: torch.Tensor, num_elites: int, tempera
     return mean, std, elite, w
 
 
-def adaptive_horizon(sigma_bar: torch.Tensor, h_base: int, h_max: int, tau: float,
-                     alpha: float) -> torch.Tensor:
+def adaptive_horizon(
+    sigma_bar: torch.Tensor, h_base: int, h_max: int, tau: float, alpha: float
+) -> torch.Tensor:
     """eq. (H): the horizon for the next control step from the residual dispersion."""
     dH = torch.ceil(alpha * torch.clamp(sigma_bar / tau - 1.0, min=0.0))
     return torch.clamp(h_base + dH, max=h_max).long()
@@ -81,9 +94,17 @@ def sigma_bar_of(std: torch.Tensor, horizon: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def plan(model, z: torch.Tensor, horizon: torch.Tensor, prev_mean: torch.Tensor,
-         first: torch.Tensor, cfg: TDMPC2Config, discount: float,
-         task: torch.Tensor | None = None, eval_mode: bool = False) -> PlanResult:
+def plan(
+    model,
+    z: torch.Tensor,
+    horizon: torch.Tensor,
+    prev_mean: torch.Tensor,
+    first: torch.Tensor,
+    cfg: TDMPC2Config,
+    discount: float,
+    task: torch.Tensor | None = None,
+    eval_mode: bool = False,
+) -> PlanResult:
     """MPPI with a policy prior, for E environments at once.
 
     z [E, L] latents of the current observations; horizon [E] the horizon H_t of each env;
@@ -104,7 +125,7 @@ def plan(model, z: torch.Tensor, horizon: torch.Tensor, prev_mean: torch.Tensor,
 
     # Proposal: the previous mean shifted forward one step (warm start), sigma_max everywhere.
     mean = torch.zeros(E, H, A, device=z.device)
-    shifted = prev_mean[:, 1: H + 1]
+    shifted = prev_mean[:, 1 : H + 1]
     mean[:, : shifted.shape[1]] = torch.where(first[:, None, None], 0.0, shifted)
     std = torch.full((E, H, A), cfg.max_std, device=z.device)
     z_n = z[:, None].expand(E, N, z.shape[-1])
@@ -114,8 +135,9 @@ def plan(model, z: torch.Tensor, horizon: torch.Tensor, prev_mean: torch.Tensor,
         sampled = (mean[:, None] + std[:, None] * noise).clamp(-1.0, 1.0)  # bounded actions
         actions = torch.cat([pi_actions, sampled], dim=1)  # [E, N, H, A]
         G = mppi_return(model, z_n, actions, horizon, discount, task_en).nan_to_num(0.0)
-        mean, std, elite, w = mppi_update(G, actions, cfg.num_elites, cfg.temperature,
-                                          cfg.min_std, cfg.max_std)
+        mean, std, elite, w = mppi_update(
+            G, actions, cfg.num_elites, cfg.temperature, cfg.min_std, cfg.max_std
+        )
 
     # Pick one elite sequence with probability w (eq. mppi_weights); apply its first action.
     chosen = torch.multinomial(w, 1)  # [E, 1]
@@ -140,5 +162,12 @@ def discount_for(episode_length: int, cfg: TDMPC2Config) -> float:
     return min(max((frac - 1) / frac, cfg.discount_min), cfg.discount_max)
 
 
-__all__ = ["PlanResult", "adaptive_horizon", "discount_for", "mppi_return", "mppi_update",
-           "plan", "sigma_bar_of"]
+__all__ = [
+    "PlanResult",
+    "adaptive_horizon",
+    "discount_for",
+    "mppi_return",
+    "mppi_update",
+    "plan",
+    "sigma_bar_of",
+]

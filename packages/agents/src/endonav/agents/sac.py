@@ -55,11 +55,15 @@ class Actor(nn.Module):
     def forward(self, obs_seq, pos):
         """Returns (sampled action, log prob, mean action), actions in [-1, 1]."""
         mean, log_std = self.net(self.embed(obs_seq, pos)).chunk(2, dim=-1)
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
+            torch.tanh(log_std) + 1
+        )
         std = log_std.exp()
         pre = mean + std * torch.randn_like(mean)
         action = torch.tanh(pre)
-        log_prob = (-0.5 * ((pre - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = (-0.5 * ((pre - mean) / std).pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(
+            -1
+        )
         log_prob = log_prob - torch.log(1 - action.pow(2) + 1e-6).sum(-1)
         return action, log_prob, torch.tanh(mean)
 
@@ -76,7 +80,9 @@ class Critic(nn.Module):
 
 class SACActingState:
     def __init__(self, agent: SAC, num_envs: int):
-        self.window = ObservationWindow(num_envs, agent.obs_dim, agent.cfg.lstm_window, agent.device)
+        self.window = ObservationWindow(
+            num_envs, agent.obs_dim, agent.cfg.lstm_window, agent.device
+        )
 
     def state_dict(self) -> dict:
         return {"window": self.window.state_dict()}
@@ -88,8 +94,14 @@ class SACActingState:
 class SAC:
     name = "sac"
 
-    def __init__(self, cfg: SACConfig, obs_dim: int, action_dim: int, episode_length: int,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        cfg: SACConfig,
+        obs_dim: int,
+        action_dim: int,
+        episode_length: int,
+        device: str | torch.device = "cpu",
+    ):
         self.cfg, self.obs_dim, self.action_dim = cfg, obs_dim, action_dim
         self.device = torch.device(device)
         self.episode_length = episode_length
@@ -133,11 +145,16 @@ class SAC:
         alpha = self.log_alpha.exp().detach()
         with torch.no_grad():
             a_next, logp_next, _ = self.actor(obs_seq, pos1)
-            q_next = torch.min(self.q1_target(obs_seq, pos1, a_next),
-                               self.q2_target(obs_seq, pos1, a_next)) - alpha * logp_next
+            q_next = (
+                torch.min(
+                    self.q1_target(obs_seq, pos1, a_next), self.q2_target(obs_seq, pos1, a_next)
+                )
+                - alpha * logp_next
+            )
             target = reward + not_done * c.gamma * q_next
         q_loss = F.mse_loss(self.q1(obs_seq, pos0, action), target) + F.mse_loss(
-            self.q2(obs_seq, pos0, action), target)
+            self.q2(obs_seq, pos0, action), target
+        )
         self.q_optim.zero_grad()
         q_loss.backward()
         self.q_optim.step()
@@ -151,7 +168,9 @@ class SAC:
                 actor_loss.backward()
                 self.actor_optim.step()
                 if c.autotune:
-                    alpha_loss = (-self.log_alpha.exp() * (logp.detach() + self.target_entropy)).mean()
+                    alpha_loss = (
+                        -self.log_alpha.exp() * (logp.detach() + self.target_entropy)
+                    ).mean()
                     self.alpha_optim.zero_grad()
                     alpha_loss.backward()
                     self.alpha_optim.step()
@@ -165,10 +184,15 @@ class SAC:
 
     def state_dict(self) -> dict:
         return {
-            "actor": self.actor.state_dict(), "q1": self.q1.state_dict(), "q2": self.q2.state_dict(),
-            "q1_target": self.q1_target.state_dict(), "q2_target": self.q2_target.state_dict(),
-            "q_optim": self.q_optim.state_dict(), "actor_optim": self.actor_optim.state_dict(),
-            "alpha_optim": self.alpha_optim.state_dict(), "log_alpha": self.log_alpha.detach(),
+            "actor": self.actor.state_dict(),
+            "q1": self.q1.state_dict(),
+            "q2": self.q2.state_dict(),
+            "q1_target": self.q1_target.state_dict(),
+            "q2_target": self.q2_target.state_dict(),
+            "q_optim": self.q_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "alpha_optim": self.alpha_optim.state_dict(),
+            "log_alpha": self.log_alpha.detach(),
             "num_updates": self.num_updates,
         }
 

@@ -44,8 +44,12 @@ class TDMPC2ActingState:
         self.last_horizon = self.horizon.clone()  # the horizon each env planned with last step
 
     def state_dict(self) -> dict:
-        return {"window": self.window.state_dict(), "prev_mean": self.prev_mean,
-                "horizon": self.horizon, "sigma_bar": self.sigma_bar}
+        return {
+            "window": self.window.state_dict(),
+            "prev_mean": self.prev_mean,
+            "horizon": self.horizon,
+            "sigma_bar": self.sigma_bar,
+        }
 
     def load_state_dict(self, s: dict) -> None:
         self.window.load_state_dict(s["window"])
@@ -56,20 +60,31 @@ class TDMPC2ActingState:
 class TDMPC2:
     name = "tdmpc2"
 
-    def __init__(self, cfg: TDMPC2Config, obs_dim: int, action_dim: int, episode_length: int,
-                 device: str | torch.device = "cpu"):
+    def __init__(
+        self,
+        cfg: TDMPC2Config,
+        obs_dim: int,
+        action_dim: int,
+        episode_length: int,
+        device: str | torch.device = "cpu",
+    ):
         self.cfg, self.obs_dim, self.action_dim = cfg, obs_dim, action_dim
         self.device = torch.device(device)
         self.episode_length = episode_length
         self.discount = discount_for(episode_length, cfg)
         self.model = WorldModel(cfg, obs_dim, action_dim).to(self.device)
         capturable = self.device.type == "cuda"
-        self.optim = torch.optim.Adam([
-            {"params": self.model.encoder_parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
-            {"params": self.model.model_parameters()},
-        ], lr=cfg.lr, capturable=capturable)
-        self.pi_optim = torch.optim.Adam(self.model._pi.parameters(), lr=cfg.lr, eps=1e-5,
-                                         capturable=capturable)
+        self.optim = torch.optim.Adam(
+            [
+                {"params": self.model.encoder_parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
+                {"params": self.model.model_parameters()},
+            ],
+            lr=cfg.lr,
+            capturable=capturable,
+        )
+        self.pi_optim = torch.optim.Adam(
+            self.model._pi.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable
+        )
         self.scale = RunningScale(cfg.tau).to(self.device)
         self.model.eval()
         self.num_updates = 0
@@ -99,21 +114,25 @@ class TDMPC2:
         c = self.cfg
         obs = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
         first = torch.as_tensor(np.asarray(first), dtype=torch.bool, device=self.device)
-        task = None if task is None else torch.as_tensor(np.asarray(task), device=self.device).long()
+        task = (
+            None if task is None else torch.as_tensor(np.asarray(task), device=self.device).long()
+        )
         seq, pos = state.window.push(obs, first)
         z = self.model.encode(self.model.observe(seq, pos)[:, 0], task)
         if not c.mpc:
             a, mean_a, _ = self.model.pi(z, task)
             return (mean_a if eval_mode else a).cpu().numpy()
         state.horizon = torch.where(first, c.horizon, state.horizon)  # H_0 = H_base
-        result = plan(self.model, z, state.horizon, state.prev_mean, first, c, self.discount,
-                      task, eval_mode)
+        result = plan(
+            self.model, z, state.horizon, state.prev_mean, first, c, self.discount, task, eval_mode
+        )
         state.prev_mean = result.mean
         state.sigma_bar = result.sigma_bar
         state.last_horizon = state.horizon.clone()
         if c.adaptive_horizon:  # eq. (H): the horizon of the next control step
-            state.horizon = adaptive_horizon(result.sigma_bar, c.horizon, c.horizon_max,
-                                             c.horizon_tau, c.horizon_alpha)
+            state.horizon = adaptive_horizon(
+                result.sigma_bar, c.horizon, c.horizon_max, c.horizon_tau, c.horizon_alpha
+            )
         return result.action.cpu().numpy()
 
     # --- learning ------------------------------------------------------------------------------
@@ -122,9 +141,16 @@ class TDMPC2:
         b = buffer.sample(c.batch_size, c.horizon, self.history)
         dev = self.device
         self.model.train()
-        out = self._update_fn(b.obs_seq.to(dev, non_blocking=True), b.pos.to(dev),
-                              b.action.to(dev), b.reward.to(dev), b.terminated.to(dev),
-                              b.task.to(dev) if c.num_tasks > 1 else None)
+        if self.cfg.compile and dev.type == "cuda":
+            torch.compiler.cudagraph_mark_step_begin()
+        out = self._update_fn(
+            b.obs_seq.to(dev, non_blocking=True),
+            b.pos.to(dev),
+            b.action.to(dev),
+            b.reward.to(dev),
+            b.terminated.to(dev),
+            b.task.to(dev) if c.num_tasks > 1 else None,
+        )
         self.model.eval()
         self.num_updates += 1
         return out
@@ -153,13 +179,20 @@ class TDMPC2:
         r_logits = m.reward(zs[:-1], action, task)  # [H, B, bins]
         bins = (c.num_bins, c.vmin, c.vmax)
         reward_loss = (soft_ce(r_logits, reward, *bins).mean(-1) * rho).sum() / H
-        value_loss = (soft_ce(q_logits, td_target.unsqueeze(0).expand_as(q_logits[..., 0]),
-                              *bins).mean(-1) * rho).sum() / (H * c.num_q)
+        value_loss = (
+            soft_ce(q_logits, td_target.unsqueeze(0).expand_as(q_logits[..., 0]), *bins).mean(-1)
+            * rho
+        ).sum() / (H * c.num_q)
         consistency = consistency / H
-        total = c.consistency_coef * consistency + c.reward_coef * reward_loss + c.value_coef * value_loss
+        total = (
+            c.consistency_coef * consistency
+            + c.reward_coef * reward_loss
+            + c.value_coef * value_loss
+        )
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(
-            [p for g in self.optim.param_groups for p in g["params"]], c.grad_clip_norm)
+            [p for g in self.optim.param_groups for p in g["params"]], c.grad_clip_norm
+        )
         self.optim.step()
         self.optim.zero_grad(set_to_none=True)
 
@@ -176,16 +209,25 @@ class TDMPC2:
         self.pi_optim.step()
         self.pi_optim.zero_grad(set_to_none=True)
         m.soft_update_target_Q()
-        return {"consistency_loss": consistency.detach(), "reward_loss": reward_loss.detach(),
-                "value_loss": value_loss.detach(), "pi_loss": pi_loss.detach(),
-                "total_loss": total.detach(), "grad_norm": grad_norm.detach(),
-                "pi_scale": self.scale.value.detach().clone()}
+        return {
+            "consistency_loss": consistency.detach(),
+            "reward_loss": reward_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "pi_loss": pi_loss.detach(),
+            "total_loss": total.detach(),
+            "grad_norm": grad_norm.detach(),
+            "pi_scale": self.scale.value.detach().clone(),
+        }
 
     # --- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"model": self.model.state_dict(), "optim": self.optim.state_dict(),
-                "pi_optim": self.pi_optim.state_dict(), "scale": self.scale.state_dict(),
-                "num_updates": self.num_updates}
+        return {
+            "model": self.model.state_dict(),
+            "optim": self.optim.state_dict(),
+            "pi_optim": self.pi_optim.state_dict(),
+            "scale": self.scale.state_dict(),
+            "num_updates": self.num_updates,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])

@@ -1,6 +1,7 @@
-"""Training loop for either agent on a Gymnasium vector environment, and its command line:
+r"""Training loop for either agent on a Gymnasium vector environment, and its command line:
 
-    python -m endonav.agents.train --algo {tdmpc2,sac} --env Pendulum-v1 --steps N --seed S --out DIR
+    python -m endonav.agents.train --algo {tdmpc2,sac} --env Pendulum-v1 \
+        --steps N --seed S --out DIR
 
 writes DIR/curve.csv and DIR/curve.json (evaluation and training returns against environment
 steps), DIR/checkpoint/ (agent, optimisers, replay buffer, counters, RNG states: resumable with
@@ -33,17 +34,27 @@ EVAL_SEED_OFFSET = 10**6
 def make_vector_env(env_id: str, num_envs: int, **env_kwargs) -> gym.vector.VectorEnv:
     """A synchronous vector env whose sub-environments the trainer resets itself (so every
     episode's reset seed is known, which makes runs resumable bit for bit)."""
-    return gym.make_vec(env_id, num_envs=num_envs, vectorization_mode="sync",
-                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
-                        **env_kwargs)
+    return gym.make_vec(
+        env_id,
+        num_envs=num_envs,
+        vectorization_mode="sync",
+        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
+        **env_kwargs,
+    )
 
 
 def episode_seed(seed: int, env: int, episode: int) -> int:
     return int(np.random.SeedSequence([seed, env, episode]).generate_state(1)[0])
 
 
-def make_agent(algo: str, obs_dim: int, action_dim: int, episode_length: int,
-               cfg: TDMPC2Config | SACConfig | None = None, device: str = "cpu"):
+def make_agent(
+    algo: str,
+    obs_dim: int,
+    action_dim: int,
+    episode_length: int,
+    cfg: TDMPC2Config | SACConfig | None = None,
+    device: str = "cpu",
+):
     if algo == "tdmpc2":
         return TDMPC2(cfg or TDMPC2Config(), obs_dim, action_dim, episode_length, device)
     if algo == "sac":
@@ -54,10 +65,21 @@ def make_agent(algo: str, obs_dim: int, action_dim: int, episode_length: int,
 class Trainer:
     """Owns the environments, the agent and its replay buffer for one training run."""
 
-    def __init__(self, algo: str, env_id: str, seed: int, out: str | Path, num_envs: int = 1,
-                 cfg: TDMPC2Config | SACConfig | None = None, eval_every: int = 2000,
-                 eval_episodes: int = 10, device: str = "cpu", buffer_device: str = "cpu",
-                 log=print, env_kwargs: dict | None = None):
+    def __init__(
+        self,
+        algo: str,
+        env_id: str,
+        seed: int,
+        out: str | Path,
+        num_envs: int = 1,
+        cfg: TDMPC2Config | SACConfig | None = None,
+        eval_every: int = 2000,
+        eval_episodes: int = 10,
+        device: str = "cpu",
+        buffer_device: str = "cpu",
+        log=print,
+        env_kwargs: dict | None = None,
+    ):
         self.algo, self.env_id, self.seed, self.out = algo, env_id, seed, Path(out)
         self.num_envs, self.eval_every, self.eval_episodes = num_envs, eval_every, eval_episodes
         self.log = log
@@ -68,11 +90,13 @@ class Trainer:
         self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
         obs_dim = int(np.prod(self.envs.single_observation_space.shape))
         action_dim = int(np.prod(space.shape))
-        self.episode_length = (self.env_kwargs.get("max_episode_steps")
-                               or gym.spec(env_id).max_episode_steps or 1000)
+        self.episode_length = (
+            self.env_kwargs.get("max_episode_steps") or gym.spec(env_id).max_episode_steps or 1000
+        )
         self.agent = make_agent(algo, obs_dim, action_dim, self.episode_length, cfg, device)
-        self.buffer = ReplayBuffer(obs_dim, action_dim, self.agent.cfg.buffer_size, buffer_device,
-                                   seed=seed)
+        self.buffer = ReplayBuffer(
+            obs_dim, action_dim, self.agent.cfg.buffer_size, buffer_device, seed=seed
+        )
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.acting = self.agent.new_acting_state(num_envs)
         self.step = 0  # environment steps taken (summed over environments)
@@ -90,8 +114,10 @@ class Trainer:
 
     # --- environment plumbing -----------------------------------------------------------------
     def _reset(self, mask: np.ndarray) -> np.ndarray:
-        seeds = [episode_seed(self.seed, e, int(self.episodes[e])) if mask[e] else None
-                 for e in range(self.num_envs)]
+        seeds = [
+            episode_seed(self.seed, e, int(self.episodes[e])) if mask[e] else None
+            for e in range(self.num_envs)
+        ]
         obs, _ = self.envs.reset(seed=seeds, options={"reset_mask": mask})
         self.episodes[mask] += 1
         return obs.astype(np.float32).reshape(self.num_envs, -1)
@@ -112,7 +138,9 @@ class Trainer:
                     self.solved = True
                     return
             if self.step < agent.seed_steps:  # seed steps: uniform random actions
-                action = self.rng.uniform(-1, 1, (self.num_envs, agent.action_dim)).astype(np.float32)
+                action = self.rng.uniform(-1, 1, (self.num_envs, agent.action_dim)).astype(
+                    np.float32
+                )
             else:
                 action = agent.act(self.obs, self.first, self.acting)
                 if hasattr(self.acting, "last_horizon"):  # log the horizon each env planned with
@@ -126,7 +154,9 @@ class Trainer:
             self.step += self.num_envs
             done = np.asarray(term) | np.asarray(trunc)
             for e in np.flatnonzero(done):
-                self._record(train_return=float(self.ep_return[e]), train_length=int(self.ep_len[e]))
+                self._record(
+                    train_return=float(self.ep_return[e]), train_length=int(self.ep_len[e])
+                )
             self.ep_return[done], self.ep_len[done] = 0.0, 0
             if done.any():
                 next_obs[done] = self._reset(done)[done]
@@ -170,8 +200,9 @@ class Trainer:
             if self.step < self.agent.seed_steps and self.step == 0:
                 action = np.zeros((n, self.agent.action_dim), np.float32)
             else:
-                action = self.agent.act(obs.astype(np.float32).reshape(n, -1), first, state,
-                                        eval_mode=True)
+                action = self.agent.act(
+                    obs.astype(np.float32).reshape(n, -1), first, state, eval_mode=True
+                )
             obs, r, term, trunc, _ = envs.step(self._to_env(action))
             total += r * alive
             alive &= ~(np.asarray(term) | np.asarray(trunc))
@@ -185,17 +216,29 @@ class Trainer:
         self.log(f"step {self.step:>8d}  eval return {mean:9.2f} ± {total.std():.2f}")
         return mean
 
-    # --- files -------------------------------------------------------------------------------------
+    # --- files ---------------------------------------------------------------------------------
     def write_curve(self) -> None:
         self.out.mkdir(parents=True, exist_ok=True)
-        keys = ["step", "eval_return", "eval_return_std", "mean_horizon", "train_return",
-                "train_length"]
+        keys = [
+            "step",
+            "eval_return",
+            "eval_return_std",
+            "mean_horizon",
+            "train_return",
+            "train_length",
+        ]
         with open(self.out / "curve.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=keys)
             w.writeheader()
             w.writerows(self.curve)
-        meta = {"algo": self.algo, "env": self.env_id, "seed": self.seed, "steps": self.step,
-                "config": dataclasses.asdict(self.agent.cfg), "curve": self.curve}
+        meta = {
+            "algo": self.algo,
+            "env": self.env_id,
+            "seed": self.seed,
+            "steps": self.step,
+            "config": dataclasses.asdict(self.agent.cfg),
+            "curve": self.curve,
+        }
         (self.out / "curve.json").write_text(json.dumps(meta, indent=1))
 
     def save_checkpoint(self, path: str | Path | None = None) -> Path:
@@ -205,14 +248,22 @@ class Trainer:
         if not self.at_episode_boundary:
             raise RuntimeError("checkpoint only at an episode boundary of every environment")
         tree = {
-            "algo": self.algo, "env": self.env_id, "seed": self.seed,
+            "algo": self.algo,
+            "env": self.env_id,
+            "seed": self.seed,
             "config": dataclasses.asdict(self.agent.cfg),
-            "agent": self.agent.state_dict(), "acting": self.acting.state_dict(),
-            "trainer": {"step": self.step, "episodes": self.episodes.tolist(),
-                        "update_credit": self.update_credit, "pretrained": self.pretrained,
-                        "next_eval": self.next_eval, "curve": self.curve,
-                        "horizon": [self.horizon_sum, self.horizon_count],
-                        "rng": self.rng.bit_generator.state},
+            "agent": self.agent.state_dict(),
+            "acting": self.acting.state_dict(),
+            "trainer": {
+                "step": self.step,
+                "episodes": self.episodes.tolist(),
+                "update_credit": self.update_credit,
+                "pretrained": self.pretrained,
+                "next_eval": self.next_eval,
+                "curve": self.curve,
+                "horizon": [self.horizon_sum, self.horizon_count],
+                "rng": self.rng.bit_generator.state,
+            },
             "torch_rng": torch.get_rng_state(),
         }
         save_state(path / "state", tree)
@@ -223,8 +274,10 @@ class Trainer:
         path = Path(path)
         tree = load_state(path / "state")
         if (tree["algo"], tree["env"]) != (self.algo, self.env_id):
-            raise CheckpointError(f"{path}: holds a {tree['algo']} run on {tree['env']}, not "
-                                  f"{self.algo} on {self.env_id}")
+            raise CheckpointError(
+                f"{path}: holds a {tree['algo']} run on {tree['env']}, not "
+                f"{self.algo} on {self.env_id}"
+            )
         if tree["config"] != dataclasses.asdict(self.agent.cfg):
             raise CheckpointError(f"{path}: its config differs from the agent's")
         self.agent.load_state_dict(tree["agent"])
@@ -235,8 +288,9 @@ class Trainer:
         self.pretrained, self.next_eval, self.curve = t["pretrained"], t["next_eval"], t["curve"]
         self.horizon_sum, self.horizon_count = t["horizon"]
         self.rng.bit_generator.state = t["rng"]
-        self.buffer = ReplayBuffer.load(path / "buffer", capacity=self.buffer.capacity,
-                                        device=self.buffer.device)
+        self.buffer = ReplayBuffer.load(
+            path / "buffer", capacity=self.buffer.capacity, device=self.buffer.device
+        )
         self.obs = self._reset(np.ones(self.num_envs, bool))
         self.first = np.ones(self.num_envs, bool)
         self.ep_return[:], self.ep_len[:] = 0.0, 0
@@ -256,8 +310,11 @@ def _parse_overrides(pairs: list[str], cfg):
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m endonav.agents.train", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m endonav.agents.train",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--algo", choices=["tdmpc2", "sac"], required=True)
     p.add_argument("--env", default="Pendulum-v1")
     p.add_argument("--steps", type=int, required=True, help="environment steps")
@@ -265,38 +322,64 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--out", required=True)
     p.add_argument("--num-envs", type=int, default=1)
     p.add_argument("--model-size", type=int, default=5, help="TD-MPC2 size (1, 5, 19, 48, 317)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config field, e.g. --set batch_size=256 (repeatable)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config field, e.g. --set batch_size=256 (repeatable)",
+    )
     p.add_argument("--eval-every", type=int, default=2000)
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=0, help="0: only at the end")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
-    p.add_argument("--stop-at-return", type=float, default=None,
-                   help="stop once an evaluation's mean return exceeds this")
+    p.add_argument(
+        "--stop-at-return",
+        type=float,
+        default=None,
+        help="stop once an evaluation's mean return exceeds this",
+    )
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = (TDMPC2Config.for_model_size(args.model_size) if args.algo == "tdmpc2" else SACConfig())
+    cfg = TDMPC2Config.for_model_size(args.model_size) if args.algo == "tdmpc2" else SACConfig()
     cfg = _parse_overrides(args.set, cfg)
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    progress = Progress(TextColumn("{task.description}"), BarColumn(),
-                        TextColumn("{task.completed}/{task.total} steps"), TimeRemainingColumn())
+    progress = Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} steps"),
+        TimeRemainingColumn(),
+    )
     with progress:
-        trainer = Trainer(args.algo, args.env, args.seed, args.out, args.num_envs, cfg,
-                          args.eval_every, args.eval_episodes, args.device, log=progress.console.print)
+        trainer = Trainer(
+            args.algo,
+            args.env,
+            args.seed,
+            args.out,
+            args.num_envs,
+            cfg,
+            args.eval_every,
+            args.eval_episodes,
+            args.device,
+            log=progress.console.print,
+        )
         if args.resume:
             trainer.load_checkpoint(Path(args.out) / "checkpoint")
-        bar = progress.add_task(f"{args.algo} {args.env} seed {args.seed}", total=args.steps,
-                                completed=trainer.step)
+        bar = progress.add_task(
+            f"{args.algo} {args.env} seed {args.seed}", total=args.steps, completed=trainer.step
+        )
         start = time.time()
         every = args.checkpoint_every or args.steps
         while trainer.step < args.steps and not trainer.solved:
-            trainer.run(min(args.steps, (trainer.step // every + 1) * every),
-                        progress=lambda s: progress.update(bar, completed=s),
-                        target_return=args.stop_at_return)
+            trainer.run(
+                min(args.steps, (trainer.step // every + 1) * every),
+                progress=lambda s: progress.update(bar, completed=s),
+                target_return=args.stop_at_return,
+            )
             trainer.write_curve()
             if trainer.at_episode_boundary:
                 trainer.save_checkpoint()
@@ -307,10 +390,17 @@ def main(argv: list[str] | None = None) -> dict:
     trainer.buffer.flush()
     trainer.buffer.save(Path(args.out) / "buffer")
     evals = [r["eval_return"] for r in trainer.curve if "eval_return" in r]
-    summary = {"algo": args.algo, "env": args.env, "seed": args.seed, "steps": trainer.step,
-               "final_eval_return": evals[-1] if evals else None,
-               "best_eval_return": max(evals) if evals else None, "wall_s": wall,
-               "solved": trainer.solved, "stop_at_return": args.stop_at_return}
+    summary = {
+        "algo": args.algo,
+        "env": args.env,
+        "seed": args.seed,
+        "steps": trainer.step,
+        "final_eval_return": evals[-1] if evals else None,
+        "best_eval_return": max(evals) if evals else None,
+        "wall_s": wall,
+        "solved": trainer.solved,
+        "stop_at_return": args.stop_at_return,
+    }
     (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary))
     return summary

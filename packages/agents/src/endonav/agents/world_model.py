@@ -25,9 +25,15 @@ class WorldModel(nn.Module):
         self._embedder = LSTMEmbedder(obs_dim, cfg.lstm_dim) if cfg.lstm_dim > 0 else None
         enc_in = obs_dim + cfg.lstm_dim + task_dim
         za, bins = cfg.latent_dim + action_dim + task_dim, cfg.num_bins
-        self._encoder = mlp(enc_in, max(cfg.num_enc_layers - 1, 1) * [cfg.enc_dim], cfg.latent_dim,
-                            out_act=SimNorm(cfg.simnorm_dim))
-        self._dynamics = mlp(za, 2 * [cfg.mlp_dim], cfg.latent_dim, out_act=SimNorm(cfg.simnorm_dim))
+        self._encoder = mlp(
+            enc_in,
+            max(cfg.num_enc_layers - 1, 1) * [cfg.enc_dim],
+            cfg.latent_dim,
+            out_act=SimNorm(cfg.simnorm_dim),
+        )
+        self._dynamics = mlp(
+            za, 2 * [cfg.mlp_dim], cfg.latent_dim, out_act=SimNorm(cfg.simnorm_dim)
+        )
         self._reward = mlp(za, 2 * [cfg.mlp_dim], bins)
         self._pi = mlp(cfg.latent_dim + task_dim, 2 * [cfg.mlp_dim], 2 * action_dim)
         self._Qs = QEnsemble(cfg.num_q, za, cfg.mlp_dim, bins, cfg.dropout)
@@ -57,8 +63,9 @@ class WorldModel(nn.Module):
     @torch.no_grad()
     def soft_update_target_Q(self) -> None:
         """Polyak averaging of the target Q-functions (ref tau = 0.01)."""
-        torch._foreach_lerp_(list(self._target_Qs.parameters()), list(self._Qs.parameters()),
-                             self.cfg.tau)
+        torch._foreach_lerp_(
+            list(self._target_Qs.parameters()), list(self._Qs.parameters()), self.cfg.tau
+        )
 
     # --- the model's terms ---------------------------------------------------------------------
     def _with_task(self, x: torch.Tensor, task: torch.Tensor | None) -> torch.Tensor:
@@ -109,8 +116,9 @@ class WorldModel(nn.Module):
         log_prob = log_prob - torch.log(torch.relu(1 - action.pow(2)) + 1e-6).sum(-1)
         return action, torch.tanh(mu), log_prob
 
-    def Q(self, z, a, task=None, return_type: str = "min", target: bool = False,
-          detach: bool = False) -> torch.Tensor:
+    def Q(
+        self, z, a, task=None, return_type: str = "min", target: bool = False, detach: bool = False
+    ) -> torch.Tensor:
         """Q_psi. `all`: logits of every member [num_q, ..., bins]; `min` / `avg`: the min or
         the mean of two randomly chosen members, as scalars [...] (the paper's Q-bar is `avg`)."""
         x = self._with_task(torch.cat([z, a], dim=-1), task)
