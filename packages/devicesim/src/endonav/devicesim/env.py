@@ -116,100 +116,108 @@ class NavConfig:
 # axis; until it offers pre-insertion to a point, this writes the State directly)
 
 
-def material_coordinates(spec: DeviceSpec, inserted: float) -> np.ndarray:
-    """The solver's vertex distribution on ``inserted`` mm (rod_kernels.spacing_for), tip first.
-    Any consistent distribution would do: the solver resamples every substep."""
+def material_coordinates(spec: DeviceSpec, inserted) -> np.ndarray:
+    """The solver's vertex distribution (rod_kernels.spacing_for), tip first, for one inserted
+    length or an array of them ([k] -> [k, n]). Any consistent distribution would do: the
+    solver resamples every substep."""
+    ell = np.atleast_1d(np.asarray(inserted, dtype=np.float64))
     n = spec.n_vertices
     segs = n - 1
     a, ramp, hs = spec.h_tip, spec.ramp_length, spec.h_shaft
 
-    def phi(b, h_shaft, u):
-        if b <= 1e-9:
-            return u / a
-        if u <= ramp:
-            return math.log(1.0 + b * u / a) / b
-        return math.log(1.0 + b * ramp / a) / b + (u - ramp) / h_shaft
+    def phi(a_, b, h_shaft, u):
+        b_safe = np.maximum(b, 1e-12)
+        ramp_part = np.log1p(b_safe * np.minimum(u, ramp) / a_) / b_safe
+        curved = np.where(u <= ramp, ramp_part, ramp_part + (u - ramp) / h_shaft)
+        return np.where(b <= 1e-9, u / a_, curved)
 
     def phi_inv(a_, b, h_shaft, p):
-        if b <= 1e-9:
-            return p * a_
-        p_ramp = math.log(1.0 + b * ramp / a_) / b
-        if p <= p_ramp:
-            return a_ * (math.exp(b * p) - 1.0) / b
-        return ramp + (p - p_ramp) * h_shaft
+        b_safe = np.maximum(b, 1e-12)
+        p_ramp = np.log1p(b_safe * ramp / a_) / b_safe
+        inside = a_ * np.expm1(b_safe * np.minimum(p, p_ramp)) / b_safe
+        curved = np.where(p <= p_ramp, inside, ramp + (p - p_ramp) * h_shaft)
+        return np.where(b <= 1e-9, p * a_, curved)
 
-    if inserted <= segs * a:
-        return np.linspace(0.0, inserted, n)
-    total = phi((hs - a) / ramp, hs, inserted)
-    if total >= segs:
-        sc = total / segs
-        law = (a * sc, (hs - a) * sc / ramp, hs * sc)
-    else:
-        lo, hi = a, hs
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            if phi((mid - a) / ramp, mid, inserted) > segs:
-                lo = mid
-            else:
-                hi = mid
-        h2 = 0.5 * (lo + hi)
-        sc = phi((h2 - a) / ramp, h2, inserted) / segs
-        law = (a * sc, (h2 - a) * sc / ramp, h2 * sc)
-    u = np.array([min(phi_inv(law[0], law[1], law[2], float(i)), inserted) for i in range(n)])
-    u[-1] = inserted
-    return u
+    total = phi(a, (hs - a) / ramp, hs, ell)
+    lo, hi = np.full_like(ell, a), np.full_like(ell, hs)
+    for _ in range(40):  # lower h_shaft until the n vertices fit (a short insertion)
+        mid = 0.5 * (lo + hi)
+        over = phi(a, (mid - a) / ramp, mid, ell) > segs
+        lo, hi = np.where(over, mid, lo), np.where(over, hi, mid)
+    h2 = np.where(total >= segs, hs, 0.5 * (lo + hi))
+    sc = phi(a, (h2 - a) / ramp, h2, ell) / segs
+    i = np.arange(n, dtype=np.float64)[None]
+    u = phi_inv((a * sc)[:, None], ((h2 - a) * sc / ramp)[:, None], (h2 * sc)[:, None], i)
+    u = np.minimum(u, ell[:, None])
+    uniform = ell <= segs * a
+    u[uniform] = np.linspace(0.0, 1.0, n)[None] * ell[uniform, None]
+    u[:, -1] = ell
+    return u[0] if np.ndim(inserted) == 0 else u
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+    """Hamilton product of quaternions (..., 4) stored (x, y, z, w)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz],
+                    axis=-1)
 
 
 def _quat_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Smallest rotation taking unit vector a to unit vector b (x, y, z, w)."""
-    c = float(np.dot(a, b))
+    """Smallest rotations taking unit vectors a to b (..., 3) -> (..., 4)."""
+    c = np.sum(a * b, axis=-1)
     axis = np.cross(a, b)
-    if c < -1.0 + 1e-9:
-        perp = np.cross(a, [1.0, 0.0, 0.0])
-        if np.linalg.norm(perp) < 1e-6:
-            perp = np.cross(a, [0.0, 1.0, 0.0])
-        perp /= np.linalg.norm(perp)
-        return np.array([perp[0], perp[1], perp[2], 0.0])
-    s = math.sqrt(2.0 * (1.0 + c))
-    return np.array([axis[0] / s, axis[1] / s, axis[2] / s, 0.5 * s])
+    s = np.sqrt(np.maximum(2.0 * (1.0 + c), 1e-18))
+    q = np.concatenate([axis / s[..., None], 0.5 * s[..., None]], axis=-1)
+    flip = c < -1.0 + 1e-9  # opposite: a half turn about any perpendicular axis
+    if np.any(flip):
+        perp = np.cross(a[flip], [1.0, 0.0, 0.0])
+        weak = np.linalg.norm(perp, axis=-1) < 1e-6
+        perp[weak] = np.cross(a[flip][weak], [0.0, 1.0, 0.0])
+        perp /= np.linalg.norm(perp, axis=-1, keepdims=True)
+        q[flip] = np.concatenate([perp, np.zeros((len(perp), 1))], axis=-1)
+    return q
 
 
-def rod_along_path(path: np.ndarray, spec: DeviceSpec, inserted: float,
-                   insertion_frame: np.ndarray):
-    """Vertices (tip first), material coordinates and segment quaternions of ``spec`` inserted
-    ``inserted`` mm along ``path`` (polyline starting at the insertion point). The frames are
-    parallel-transported from the insertion frame, so the rod carries no twist."""
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
+def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    qv = np.concatenate([v, np.zeros(v.shape[:-1] + (1,))], axis=-1)
+    conj = q * np.array([-1.0, -1.0, -1.0, 1.0])
+    return _quat_mul(_quat_mul(q, qv), conj)[..., :3]
+
+
+def rods_along_paths(paths, spec: DeviceSpec, inserted: np.ndarray, frames: np.ndarray):
+    """``spec`` inserted ``inserted[k]`` mm along ``paths[k]`` (polylines starting at the
+    insertion point), for k rods at once: vertices [k, n, 3] (tip first), material coordinates
+    [k, n] and segment quaternions [k, n - 1, 4]. The frames are parallel-transported from the
+    insertion frames ``frames`` [k, 4], so the rods carry no twist."""
+    inserted = np.asarray(inserted, dtype=np.float64).reshape(-1)
     u = material_coordinates(spec, inserted)
-    a = np.clip(inserted - u, 0.0, arc[-1])  # arc from the insertion point
-    x = np.stack([np.interp(a, arc, path[:, k]) for k in range(3)], axis=1)
-    n = len(u)
-    q = np.zeros((n - 1, 4))
-    qk = np.asarray(insertion_frame, dtype=np.float64)
-    prev = _rotate(qk, np.array([0.0, 0.0, 1.0]))
+    k, n = u.shape
+    x = np.zeros((k, n, 3))
+    for r, path in enumerate(paths):
+        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+        a = np.clip(inserted[r] - u[r], 0.0, arc[-1])  # arc from the insertion point
+        x[r] = np.stack([np.interp(a, arc, path[:, c]) for c in range(3)], axis=1)
+    q = np.zeros((k, n - 1, 4))
+    qk = np.asarray(frames, dtype=np.float64).reshape(k, 4)
+    prev = _rotate(qk, np.broadcast_to([0.0, 0.0, 1.0], (k, 3)))
     for j in range(n - 2, -1, -1):
-        d = x[j] - x[j + 1]
-        ln = np.linalg.norm(d)
-        d = prev if ln < 1e-9 else d / ln
+        d = x[:, j] - x[:, j + 1]
+        ln = np.linalg.norm(d, axis=1, keepdims=True)
+        d = np.where(ln < 1e-9, prev, d / np.maximum(ln, 1e-12))
         qk = _quat_mul(_quat_between(prev, d), qk)
-        qk /= np.linalg.norm(qk)
-        q[j] = qk
+        qk /= np.linalg.norm(qk, axis=1, keepdims=True)
+        q[:, j] = qk
         prev = d
     return x, u, q
 
 
-def _rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    qv = np.array([v[0], v[1], v[2], 0.0])
-    conj = np.array([-q[0], -q[1], -q[2], q[3]])
-    return _quat_mul(_quat_mul(q, qv), conj)[:3]
+def rod_along_path(path: np.ndarray, spec: DeviceSpec, inserted: float,
+                   insertion_frame: np.ndarray):
+    """One rod of :func:`rods_along_paths`."""
+    x, u, q = rods_along_paths([path], spec, [inserted], np.asarray(insertion_frame)[None])
+    return x[0], u[0], q[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -404,6 +412,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         entry = np.full((k, MAX_ENTRY_INTERVALS, 3), -1.0, np.float32)
         has_entry = np.zeros(k, bool)
         meta = np.zeros((k, 4), np.int64)
+        paths = []
         for i, e in enumerate(envs):
             ep = self._queue.pop(0) if self._queue else self.sampler.episode(
                 int(e), int(self._counter[e]))
@@ -423,15 +432,10 @@ class NavVecEnv(gym.vector.VectorEnv):
                 path = np.vstack([ip, path])
             frame = frame_for_direction(tree.insertion_direction)
             length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+            paths.append(path)
             for d, spec in enumerate(self.specs):
                 ell = length - (self.config.catheter_behind_mm if d > 0 else 0.0)
-                ell = float(np.clip(ell, spec.min_inserted_length, spec.length))
-                x, u, q = rod_along_path(path, spec, ell, frame)
-                n = spec.n_vertices
-                pos[i, offs[d]:offs[d] + n] = x
-                mat[i, offs[d]:offs[d] + n] = u
-                quat[i, soffs[d]:soffs[d] + n - 1] = q
-                ins[i, d] = ell
+                ins[i, d] = float(np.clip(ell, spec.min_inserted_length, spec.length))
             vasc[i] = g
             ipt[i] = ip
             ifr[i] = frame
@@ -449,6 +453,12 @@ class NavVecEnv(gym.vector.VectorEnv):
                                s0, s1)
                 has_entry[i] = True
             meta[i] = (ep.task_id, ep.config_index, ep.patient, ep.target_index)
+        for d, spec in enumerate(self.specs):  # all rods of one device at once
+            x, u, q = rods_along_paths(paths, spec, ins[:, d], ifr)
+            n = spec.n_vertices
+            pos[:, offs[d]:offs[d] + n] = x
+            mat[:, offs[d]:offs[d] + n] = u
+            quat[:, soffs[d]:soffs[d] + n - 1] = q
         dev = self.torch_device
         idx = torch.as_tensor(envs, device=dev)
 
