@@ -58,3 +58,22 @@ def test_ray_nodes_equal_local_nodes(trained, tmp_path, tiny_config, ray_executo
         ba, bb = ReplayBuffer.load(a / "buffer"), ReplayBuffer.load(b / "buffer")
         for field in ("obs", "action", "reward", "next_obs", "terminated", "task_id", "serial"):
             assert np.array_equal(ba.column(field), bb.column(field)), (node.label, field)
+
+
+def test_on_ray_a_failed_node_blocks_only_its_descendants(tmp_path, tiny_config, monkeypatch):
+    from endonav.pef.node import NodeStore
+    from endonav.pef.runner import RunError
+    from endonav.pef.stand_in import FAIL_ON
+
+    monkeypatch.setenv(FAIL_ON, "v1/A1")  # set before Ray starts: its workers inherit it
+    ex = RayExecutor(num_cpus=2, gpus_per_node=0, cpus_per_node=1,
+                     init_kwargs={"object_store_memory": 80 * 1024 * 1024})
+    exp = experiment_from_dict(tiny_config, path="tiny")
+    try:
+        with pytest.raises(RunError, match=r"1 node\(s\) failed \(2 blocked"):
+            run_nodes(exp, tmp_path / "ray", executor=ex, log=lambda s: None)
+    finally:
+        ex.close()
+    done = {p.parent.name for p in NodeStore(tmp_path / "ray").nodes.glob("*/DONE.json")}
+    a2l = [n for n in exp.plan() if n.layer == 1 and n.label.endswith("A2L")][0]
+    assert len(done) == 4 and a2l.hash in done  # the A2L branch finished regardless

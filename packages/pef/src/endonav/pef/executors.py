@@ -4,9 +4,10 @@ cluster given by address). A job is a plain JSON-able dict, so a node trains the
 everywhere; with the same seeds (and torch thread count) the results are the same. On a
 cluster every worker must see the experiment root on a shared filesystem.
 
-An executor runs a batch of independent jobs (one wave of the pyramid) and returns, per job,
-either the node's summary or the error it raised; nodes of a wave that succeed are kept even
-when others fail."""
+The local executor runs a batch of independent jobs (one wave of the pyramid: nodes whose
+parents are all in earlier waves); the Ray executor takes the whole graph at once, each node a
+task that starts as soon as its own parents are done. Both return, per job, the node's summary
+or the error it raised; nodes that succeed are kept even when others fail."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ class JobResult:
     hash: str
     summary: dict | None = None
     error: str | None = None
+    blocked: bool = False  # not run: a parent failed
 
     @property
     def ok(self) -> bool:
@@ -51,8 +53,8 @@ class LocalExecutor:
         pass
 
 
-def _ray_train(job: dict) -> dict:
-    # Ray sets OMP/MKL threads to the task's num_cpus; the job's torch_threads decides anyway
+def _ray_train(job: dict, *parents_done: dict) -> dict:
+    # the parents' summaries are passed only so that Ray starts this task after them
     return train_node(job)
 
 
@@ -62,6 +64,7 @@ class RayExecutor:
     GPUs (fractions allowed, 0 on a CPU) and `cpus_per_node` CPUs."""
 
     name = "ray"
+    runs_graphs = True
 
     def __init__(self, address: str | None = None, gpus_per_node: float = 1.0,
                  cpus_per_node: float = 1.0, num_cpus: int | None = None,
@@ -90,8 +93,20 @@ class RayExecutor:
                                  max_retries=0)(_ray_train)
 
     def run(self, jobs: Sequence[dict]) -> list[JobResult]:
+        return self.run_graph(jobs, {})
+
+    def run_graph(self, jobs: Sequence[dict], deps: dict[str, list[str]]) -> list[JobResult]:
+        """Submit every job at once (parents before children); a job waits for the jobs whose
+        hashes `deps` lists, and is reported blocked if one of them fails."""
         ray = self.ray
-        refs = {self.remote.remote(job): job["hash"] for job in jobs}
+        by_hash: dict[str, object] = {}
+        refs = {}
+        for job in jobs:
+            parents = [by_hash[p] for p in deps.get(job["hash"], []) if p in by_hash]
+            ref = self.remote.remote(job, *parents)
+            by_hash[job["hash"]] = ref
+            refs[ref] = job["hash"]
+        failed: set[str] = set()
         results: dict[str, JobResult] = {}
         pending = list(refs)
         while pending:
@@ -101,7 +116,9 @@ class RayExecutor:
             try:
                 res = JobResult(h, summary=ray.get(ref))
             except Exception as err:  # RayTaskError carries the remote traceback
-                res = JobResult(h, error=str(err))
+                up = [p for p in deps.get(h, []) if p in failed or p not in results]
+                res = JobResult(h, error=str(err), blocked=bool(up))
+                failed.add(h)
             results[h] = res
             if self.on_result:
                 self.on_result(res)

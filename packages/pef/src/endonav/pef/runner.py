@@ -82,7 +82,9 @@ def run_nodes(exp: Experiment, root: str | Path, executor=None, device: str = "a
          "hash": n.hash, "parents": n.parents, "steps": n.steps} for n in nodes])
     res, t0 = RunResult(), time.time()
     bad: set[str] = set()
-    for k, wave in enumerate(waves(nodes)):
+    if executor_runs_graphs(executor):
+        _run_graph(exp, nodes, store, executor, root, device, torch_threads, res, bad, log)
+    for k, wave in enumerate([] if executor_runs_graphs(executor) else waves(nodes)):
         jobs = []
         for n in wave:
             if any(p in bad for p in n.parents):
@@ -109,7 +111,37 @@ def run_nodes(exp: Experiment, root: str | Path, executor=None, device: str = "a
     return res
 
 
+def executor_runs_graphs(executor) -> bool:
+    return bool(getattr(executor, "runs_graphs", False))
+
+
+def _run_graph(exp, nodes, store, executor, root, device, torch_threads, res, bad, log):
+    """Submit the whole graph at once: a node starts as soon as its own parents are done (not
+    the whole previous layer). A node that is done now but has an ancestor to train is
+    submitted too: when it runs, train_node finds it done or, if that ancestor changed, stale."""
+    todo, deps = [], {}
+    for n in nodes:  # parents first
+        st = store.state(n.hash, n.parents)
+        if st.status == "done" and not any(p in deps for p in n.parents):
+            res.skipped.append(n.hash)
+            continue
+        if st.status in ("corrupt", "stale"):
+            log(f"retraining {n.method} L{n.layer} {n.label} [{n.hash}]: {st.reason}")
+        deps[n.hash] = [p for p in n.parents if p in deps or p in {m.hash for m in todo}]
+        todo.append(n)
+    if not todo:
+        return
+    log(f"training up to {len(todo)} node(s) as a task graph with the {executor.name} executor")
+    jobs = [job_for(exp, n, root, device, torch_threads) for n in todo]
+    for r in executor.run_graph(jobs, deps):
+        _record(res, r, bad, log)
+
+
 def _record(res: RunResult, r: JobResult, bad: set[str], log) -> None:
+    if r.blocked:
+        res.blocked.append(r.hash)
+        bad.add(r.hash)
+        return
     if not r.ok:
         res.failed[r.hash] = r.error
         bad.add(r.hash)
