@@ -145,3 +145,36 @@ def test_bad_input_gets_one_clear_error():
         replace(GUIDEWIRE_0035, young_modulus=float("nan"))
     with pytest.raises(ValueError, match="substeps"):
         SolverConfig(substeps=0)
+
+
+def test_devices_pre_inserted_along_a_centerline_path_lie_in_the_lumen():
+    """reset_envs(path_points=...) lays each device along the path to its inserted length."""
+    from endonav.devicesim import centerline_path
+
+    pts, radii = bend_tube()
+    tube = TubeSet.from_polyline(pts, radii)
+    b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441], coaxial=False)
+    b.add_envs([b.add_vasculature(tube)] * 2)
+    model = b.finalize("cpu")
+    state = model.state()
+    reset_envs(model, state, envs=[1], inserted_length=[120.0, 100.0], path_points=pts)
+    x = state.positions.numpy().reshape(2, model.vertices_per_env, 3)
+    assert np.allclose(state.inserted_length.numpy().reshape(2, 2)[1], [120.0, 100.0])
+    wire = x[1, model.device_slice(0)]
+    # the tip sits 120 mm along the path: past the 90 degree bend, on the +y leg
+    arc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    expect = np.array([np.interp(120.0, arc, pts[:, k]) for k in range(3)])
+    assert np.linalg.norm(wire[0] - expect) < 1e-3
+    assert (tube.signed_distance(x[1]) + MP_CATHETER_0441.radius).max() < 0.0
+    # env 0 was not touched (still straight on the access axis)
+    assert np.allclose(x[0, model.device_slice(0)][:, 1:], 0.0, atol=1e-5)
+    with pytest.raises(ValueError, match="only"):
+        reset_envs(model, state, envs=[0], inserted_length=[500.0, 100.0], path_points=pts)
+    # centerline_path of a one-branch tree to a point: the polyline up to the nearest point
+    from types import SimpleNamespace
+
+    br = SimpleNamespace(name="b", points=pts)
+    tree = SimpleNamespace(branches=[br], insertion_point=pts[0],
+                           path_from_root=lambda name: [br])
+    path = centerline_path(tree, target=pts[60] + 0.1)
+    assert len(path) == 61 and np.allclose(path[-1], pts[60])

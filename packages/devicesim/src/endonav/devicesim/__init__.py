@@ -10,11 +10,17 @@ from endonav.devicesim.devices import (
     device,
 )
 from endonav.devicesim.model import Control, Model, ModelBuilder, State
-from endonav.devicesim.solver import CONTROL_DT, SolverConfig, SolverCosseratDirect, reset_envs
+from endonav.devicesim.solver import (
+    CONTROL_DT,
+    SolverConfig,
+    SolverCosseratDirect,
+    centerline_path,
+    reset_envs,
+)
 from endonav.devicesim.vessels import TubeSet, build_grid
 
 __all__ = [
     "CATALOGUE", "CONTROL_DT", "GUIDEWIRE_0035", "MP_CATHETER_0441", "Control", "DeviceSpec",
     "Model", "ModelBuilder", "SolverConfig", "SolverCosseratDirect", "State", "TipArc",
-    "TubeSet", "build_grid", "device", "reset_envs",
+    "TubeSet", "build_grid", "centerline_path", "device", "reset_envs",
 ]

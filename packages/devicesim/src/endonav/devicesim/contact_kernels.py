@@ -17,6 +17,7 @@ from endonav.devicesim.rod_kernels import Devices, Layout
 
 DEEP_INSIDE = -1
 CONTACT_SKIN = wp.constant(0.02)  # mm: a vertex this close to the wall counts as touching
+CONTACT_RANGE = wp.constant(1.0)  # mm: points this close at a substep start get a contact plane
 
 
 @wp.struct
@@ -106,55 +107,106 @@ def device_of(layout: Layout, dev: Devices, local: int):
 
 
 @wp.kernel
-def contain_vertices(
+def find_contacts(
     layout: Layout,
     dev: Devices,
     walls: Walls,
     fault: wp.array(dtype=wp.int32),
-    x_prev: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
+    x_start: wp.array(dtype=wp.vec3),
+    vertex_plane: wp.array(dtype=wp.vec4),
+    segment_plane: wp.array(dtype=wp.vec4),
     contact_normal: wp.array(dtype=wp.vec3),
 ):
-    """Keep every vertex inside the lumen (distance >= its radius), with Coulomb friction.
-    Records the wall normal of touching vertices (zero elsewhere) for the next rod solve."""
+    """Contact generation, once per substep from the positions at its start: every vertex and
+    every segment midpoint within ``CONTACT_RANGE`` of the wall gets the wall's tangent plane
+    there, (n, c) with the condition n . p <= c (n outward, the device radius included).
+    Within the substep the iterations keep the rod on the inner side of these planes. One
+    fixed plane per point per substep means a point in the crease where two tubes meet does
+    not flip between their normals from one iteration to the next (it did, and jammed)."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     g = walls.env_vasculature[e]
+    vertex_plane[tid] = wp.vec4(0.0)
+    segment_plane[tid] = wp.vec4(0.0)
+    contact_normal[tid] = wp.vec3(0.0)
     if g < 0 or fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
     d = device_of(layout, dev, local)
-    if local - dev.vertex_offset[d] == dev.n_vertices[d] - 1:
-        return  # pinned at the insertion point
+    i = local - dev.vertex_offset[d]
+    n = dev.n_vertices[d]
     radius = dev.radius[d]
-    p = x[tid]
-    hit = wall_distance(walls, g, p, radius)
-    depth = hit[3] + radius
+    p = x_start[tid]
+    if i < n - 1:
+        hit = wall_distance(walls, g, p, radius)
+        if hit[3] + radius > -CONTACT_RANGE:
+            nrm = wp.vec3(hit[0], hit[1], hit[2])
+            vertex_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
+                                        wp.dot(nrm, p) - hit[3] - radius)
+            if hit[3] + radius > -CONTACT_SKIN:
+                contact_normal[tid] = nrm
+        mid = 0.5 * (p + x_start[tid + 1])
+        hit = wall_distance(walls, g, mid, radius)
+        if hit[3] + radius > -CONTACT_RANGE:
+            nrm = wp.vec3(hit[0], hit[1], hit[2])
+            segment_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
+                                         wp.dot(nrm, mid) - hit[3] - radius)
+
+
+@wp.kernel
+def contain_vertices(
+    layout: Layout,
+    dev: Devices,
+    fault: wp.array(dtype=wp.int32),
+    friction: float,
+    vertex_plane: wp.array(dtype=wp.vec4),
+    x_prev: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    contact_normal: wp.array(dtype=wp.vec3),
+    wall_push: wp.array(dtype=float),
+):
+    """Keep every vertex on the inner side of its contact plane, with Coulomb friction.
+    Records the normal of touching vertices (zero elsewhere) for the next rod solve, which
+    then holds them along it."""
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    if fault[e] != 0:
+        return
+    pl = vertex_plane[tid]
+    nrm = wp.vec3(pl[0], pl[1], pl[2])
     contact_normal[tid] = wp.vec3(0.0)
+    push = wall_push[tid]
+    wall_push[tid] = 0.0
+    if wp.length_sq(nrm) < 0.5:
+        return
+    p = x[tid]
+    depth = wp.dot(nrm, p) - pl[3]
+    # normal push of this iteration: what the rod solve held back (the wall took it) plus the
+    # projection below; Coulomb friction may cancel mu times that of the tangential motion
     if depth > -CONTACT_SKIN:
-        contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
+        contact_normal[tid] = nrm
     if depth > 0.0:
-        nrm = wp.vec3(hit[0], hit[1], hit[2])
         p = p - depth * nrm
-        # Coulomb friction on this substep's tangential motion
+        push += depth
+    if push > 0.0 and depth > -CONTACT_SKIN:
         disp = p - x_prev[tid]
         tang = disp - wp.dot(disp, nrm) * nrm
         tl = wp.length(tang)
-        limit = walls.friction * depth
+        limit = friction * push
         if tl <= limit:
             p = p - tang
         else:
             p = p - (limit / tl) * tang
-        x[tid] = p
+    x[tid] = p
 
 
 @wp.kernel
 def contain_midpoints(
     layout: Layout,
     dev: Devices,
-    walls: Walls,
     fault: wp.array(dtype=wp.int32),
     parity: int,
+    segment_plane: wp.array(dtype=wp.vec4),
     x: wp.array(dtype=wp.vec3),
     contact_normal: wp.array(dtype=wp.vec3),
 ):
@@ -162,8 +214,7 @@ def contain_midpoints(
     Launched twice (even, odd segments) so that no two threads move the same vertex."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
-    g = walls.env_vasculature[e]
-    if g < 0 or fault[e] != 0:
+    if fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
     d = device_of(layout, dev, local)
@@ -171,17 +222,17 @@ def contain_midpoints(
     n = dev.n_vertices[d]
     if i >= n - 1 or (i % 2) != parity:
         return
-    radius = dev.radius[d]
+    pl = segment_plane[tid]
+    nrm = wp.vec3(pl[0], pl[1], pl[2])
+    if wp.length_sq(nrm) < 0.5:
+        return
     a = x[tid]
     b = x[tid + 1]
-    hit = wall_distance(walls, g, 0.5 * (a + b), radius)
-    depth = hit[3] + radius
+    depth = wp.dot(nrm, 0.5 * (a + b)) - pl[3]
     if depth > -CONTACT_SKIN:
-        nrm = wp.vec3(hit[0], hit[1], hit[2])
         contact_normal[tid] = nrm
         contact_normal[tid + 1] = nrm
     if depth > 0.0:
-        nrm = wp.vec3(hit[0], hit[1], hit[2])
         if i == n - 2:
             x[tid] = a - 2.0 * depth * nrm  # b is pinned
         else:

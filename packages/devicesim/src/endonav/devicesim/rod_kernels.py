@@ -550,8 +550,8 @@ def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int
     if i >= n - 1:
         return wp.mat33d()
     nrm = wp.vec3d(contact_normal[vb + i])
-    return (D1 / F64(vertex_mass(dev, d, u, vb, i, n))) * (
-        wp.identity(n=3, dtype=wp.float64) - F64(beta) * wp.outer(nrm, nrm))
+    w = D1 / F64(vertex_mass(dev, d, u, vb, i, n))
+    return w * (wp.identity(n=3, dtype=wp.float64) - F64(beta) * wp.outer(nrm, nrm))
 
 
 @wp.kernel
@@ -567,6 +567,7 @@ def solve_rods(
     q: wp.array(dtype=wp.quat),
     lam: wp.array(dtype=wp.spatial_vectord),
     contact_normal: wp.array(dtype=wp.vec3),
+    wall_push: wp.array(dtype=float),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
 ):
@@ -638,6 +639,7 @@ def solve_rods(
     bb_prev = wp.mat33d()
     dlb_prev = wp.vec3d()
     dls_prev = wp.vec3d()
+    lam_s_prev = wp.vec3d()
     inv_l_prev = D0
     for j in range(ns):
         bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q)
@@ -645,8 +647,25 @@ def solve_rods(
         lam[sb + j] = lam[sb + j] + dl
         dls = top3_d(dl)
         dlb = bottom3_d(dl)
-        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta)
-        x[vb + j] = x[vb + j] + wp.vec3(w_j * (bj.inv_l * dls - inv_l_prev * dls_prev))
+        if j < n - 1:
+            # unconstrained update of vertex j, then the wall's part of it (normal frozen)
+            w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n))
+            nrm = wp.vec3d(contact_normal[vb + j])
+            held = beta > 0.0 and wp.length_sq(nrm) > D_HALF
+            dx = w_free * (bj.inv_l * dls - inv_l_prev * dls_prev)
+            if held:
+                lam_j = lam[sb + j]
+                force = bj.inv_l * top3_d(lam_j) - inv_l_prev * lam_s_prev
+                # dlambda was solved with the normal frozen: apply it so (consistently); the
+                # active set changes for the next iteration only
+                into = wp.dot(nrm, dx)
+                dx = dx - F64(beta) * into * nrm
+                if wp.dot(nrm, force) > D0:
+                    if into > D0:  # the wall took this normal push
+                        wall_push[vb + j] = wall_push[vb + j] + float(F64(beta) * into)
+                else:
+                    contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
+            x[vb + j] = x[vb + j] + wp.vec3(dx)
         wt_j = inverse_inertia(dev, d, u, vb, j, n)
         dth = wt_j * (wp.transpose(bj.js) * dls + wp.transpose(bj.ba) * dlb
                       + wp.transpose(bb_prev) * dlb_prev)
@@ -654,6 +673,7 @@ def solve_rods(
         bb_prev = bj.bb
         dlb_prev = dlb
         dls_prev = dls
+        lam_s_prev = top3_d(lam[sb + j])
         inv_l_prev = bj.inv_l
     # the proximal vertex is pinned (inverse mass 0): nothing to apply there
 

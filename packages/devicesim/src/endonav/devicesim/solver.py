@@ -37,7 +37,10 @@ class SolverConfig:
     angular_damping: float = 50.0  # 1/s
     max_speed: float = 1.0e4  # mm/s: a vertex faster than this flags its environment
     max_stretch: float = 1.5  # segment length / rest length beyond this flags it
-    contact_filter: float = 0.0  # hold touching vertices along the wall normal in the rod solve
+    # how strongly a vertex touching the wall is held along the wall normal inside the rod
+    # solve (constraint filtering: inverse mass w (I - beta n n^T)); 1.0 made the linearised
+    # system blow up at the first contact, 0.9 measured best (README, Wall)
+    contact_filter: float = 0.9
 
     def __post_init__(self) -> None:
         for key in ("substeps", "iterations"):
@@ -70,6 +73,9 @@ class SolverCosseratDirect:
             self._g = wp.zeros(ns, dtype=wp.spatial_matrixd)
             self._y = wp.zeros(ns, dtype=wp.spatial_vectord)
             self._contact_normal = wp.zeros(nv, dtype=wp.vec3)
+            self._wall_push = wp.zeros(nv, dtype=float)
+            self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
+            self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
         self._params_dt = None
         self._params = None
 
@@ -111,24 +117,29 @@ class SolverCosseratDirect:
                 m.layout, m.dev, p, s.fault, control.tip_force, self._x, self._v, self._q,
                 self._w, self._u, s.positions, self._x_prev, s.orientations, self._q_prev,
                 s.material_coords, self._lam])
+            walled = len(m.vasculatures) > 0
+            if walled:
+                wp.launch(ck.find_contacts, n_vert, device=dev, inputs=[
+                    m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
+                    self._segment_plane, self._contact_normal])
             for _ in range(self.config.iterations):
                 wp.launch(rk.solve_rods, n_rods, device=dev, inputs=[
                     m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
                     s.material_coords, s.positions, s.orientations, self._lam,
-                    self._contact_normal, self._g, self._y])
+                    self._contact_normal, self._wall_push, self._g, self._y])
                 if m.coaxial is not None:
                     inner, outer, clearance = m.coaxial
                     wp.launch(ck.couple_coaxial, m.n_envs, device=dev, inputs=[
                         m.layout, m.dev, s.fault, inner, outer, clearance, s.inserted_length,
                         s.material_coords, s.positions])
-                if len(m.vasculatures):
+                if walled:
                     wp.launch(ck.contain_vertices, n_vert, device=dev, inputs=[
-                        m.layout, m.dev, m.walls, s.fault, self._x_prev, s.positions,
-                        self._contact_normal])
+                        m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
+                        self._x_prev, s.positions, self._contact_normal, self._wall_push])
                     for parity in (0, 1):
                         wp.launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
-                            m.layout, m.dev, m.walls, s.fault, parity, s.positions,
-                            self._contact_normal])
+                            m.layout, m.dev, s.fault, parity, self._segment_plane,
+                            s.positions, self._contact_normal])
             wp.launch(rk.update_velocities, n_vert, device=dev, inputs=[
                 m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
                 s.material_coords, s.velocities, s.angular_velocities, s.fault])
@@ -144,11 +155,19 @@ class SolverCosseratDirect:
         return capture.graph
 
 
-def reset_envs(model: Model, state: State, envs=None, inserted_length=None) -> None:
-    """Put the chosen environments (all if None) back to the start: devices straight along
-    the access axis (tips relax to their rest shape in the first steps), inserted by
+def reset_envs(model: Model, state: State, envs=None, inserted_length=None,
+               path_points=None) -> None:
+    """Put the chosen environments (all if None) back to the start, inserted by
     ``inserted_length`` (per device, mm; the model's defaults if None). Other environments
-    are untouched."""
+    are untouched.
+
+    Without ``path_points`` the devices lie straight along the access axis (fine for short
+    insertions). With ``path_points`` -- one (k, 3) polyline from the insertion point along
+    the lumen (e.g. ``centerline_path(tree, target)``), or a list of one per reset env --
+    every device is laid along it to its inserted length ("pre-insert both devices along the
+    centerline path to point P"); the path must be at least as long as the longest
+    insertion. The tips start straight along the path and relax to their rest shape in the
+    first steps."""
     e = model.n_envs
     mask = np.zeros(e, dtype=np.int32)
     if envs is None:
@@ -178,3 +197,117 @@ def reset_envs(model: Model, state: State, envs=None, inserted_length=None) -> N
             model.env_insertion_frame, state.inserted_length, state.rotation, state.positions,
             state.velocities, state.orientations, state.angular_velocities,
             state.material_coords, state.fault])
+    if path_points is not None:
+        chosen = np.flatnonzero(mask)
+        if isinstance(path_points, np.ndarray) and path_points.ndim == 2:
+            paths = [path_points] * len(chosen)
+        else:
+            paths = list(path_points)
+            if len(paths) != len(chosen):
+                raise ValueError(f"reset_envs: {len(paths)} paths for {len(chosen)} envs")
+        _lay_along(model, state, chosen, paths)
+
+
+def centerline_path(tree, target=None, branch: str | None = None) -> np.ndarray:
+    """The centerline polyline (k, 3) from the insertion point to ``target`` (a point, snapped
+    to the nearest centerline point) or to the end of ``branch``, following the tree from
+    its root: what ``reset_envs(path_points=...)`` lays the devices along."""
+    branches = list(tree.branches)
+    if branch is None:
+        if target is None:
+            raise ValueError("centerline_path: give a target point or a branch name")
+        target = np.asarray(target, dtype=np.float64).reshape(3)
+        best = (np.inf, None, 0)
+        for b in branches:
+            dist = np.linalg.norm(np.asarray(b.points) - target, axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] < best[0]:
+                best = (float(dist[k]), b.name, k)
+        branch, last = best[1], best[2]
+    else:
+        last = None
+    chain = tree.path_from_root(branch)
+    pts = [np.asarray(tree.insertion_point, dtype=np.float64)[None]]
+    for b in chain:
+        p = np.asarray(b.points, dtype=np.float64)
+        if b is chain[-1] and last is not None:
+            p = p[: last + 1]
+        pts.append(p)
+    path = np.concatenate(pts)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-9])
+    return path[keep]
+
+
+def _quat_mul(a, b):
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz], -1)
+
+
+def _quat_between(a, b):
+    """Smallest rotation (x, y, z, w) taking unit vector a onto unit vector b."""
+    c = float(np.dot(a, b))
+    axis = np.cross(a, b)
+    if c < -1.0 + 1e-9:
+        perp = np.cross(a, [1.0, 0.0, 0.0])
+        if np.linalg.norm(perp) < 1e-6:
+            perp = np.cross(a, [0.0, 1.0, 0.0])
+        perp /= np.linalg.norm(perp)
+        return np.array([perp[0], perp[1], perp[2], 0.0])
+    s = np.sqrt(2.0 * (1.0 + c))
+    return np.array([axis[0] / s, axis[1] / s, axis[2] / s, 0.5 * s])
+
+
+def _lay_along(model: Model, state: State, envs: np.ndarray, paths) -> None:
+    """Place every device of ``envs`` along its env's path polyline (from the insertion
+    point), by arc length; frames by parallel transport from the clamp frame."""
+    x = state.positions.numpy()
+    q = state.orientations.numpy()
+    u = state.material_coords.numpy()
+    frames = model.env_insertion_frame.numpy()
+    nv, ns = model.vertices_per_env, model.segments_per_env
+    for e, path in zip(envs, paths, strict=True):
+        path = np.asarray(path, dtype=np.float64)
+        if path.ndim != 2 or path.shape[1] != 3 or len(path) < 2 or not np.all(
+                np.isfinite(path)):
+            raise ValueError(f"reset_envs: path_points for env {e} must be a finite (k >= 2, 3) "
+                             "polyline starting at the insertion point")
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        arc = np.concatenate([[0.0], np.cumsum(seg)])
+        ins = np.asarray(model.env_insertion_point.numpy()[e], dtype=np.float64)
+        if np.linalg.norm(path[0] - ins) > 1.0:
+            raise ValueError(f"reset_envs: path_points for env {e} start {path[0]} is not at the "
+                             f"insertion point {ins}")
+        for d, dv in enumerate(model.devices):
+            vs = e * nv + model.vertex_offsets[d]
+            ss = e * ns + model.segment_offsets[d]
+            n = dv.n_vertices
+            uu = u[vs:vs + n].astype(np.float64)
+            length = uu[-1]
+            if length > arc[-1] + 1e-3:
+                raise ValueError(f"reset_envs: {dv.name!r} inserted {length:.1f} mm but the path "
+                                 f"of env {e} is only {arc[-1]:.1f} mm long")
+            a = length - uu  # arc from the insertion point, tip first
+            pts = np.stack([np.interp(a, arc, path[:, k]) for k in range(3)], 1)
+            pts[-1] = ins
+            x[vs:vs + n] = pts
+            qk = frames[e].astype(np.float64)
+            d3 = np.array([0.0, 0.0, 1.0])
+            prev = _rotate(qk, d3)
+            for j in range(n - 2, -1, -1):  # from the clamp towards the tip
+                t = pts[j] - pts[j + 1]
+                t /= max(np.linalg.norm(t), 1e-12)
+                qk = _quat_mul(_quat_between(prev, t), qk)
+                qk /= np.linalg.norm(qk)
+                prev = t
+                q[ss + j] = qk
+    state.positions.assign(x)
+    state.orientations.assign(q)
+
+
+def _rotate(qv, v):
+    w, r = qv[3], qv[:3]
+    return (w * w - r @ r) * v + 2.0 * (r @ v) * r + 2.0 * w * np.cross(r, v)
