@@ -10,7 +10,7 @@ TINY_TOML = Path(__file__).with_name("tiny.toml")
 
 
 def test_the_shipped_configs_load_and_have_the_papers_shapes():
-    assert {"demo", "train10_test0", "train30_test10"} <= set(shipped_configs())
+    assert {"demo", "demo_nav", "train10_test0", "train30_test10"} <= set(shipped_configs())
     t10, t30 = load_experiment("train10_test0"), load_experiment("train30_test10")
     assert t10.pyramid.layer_sizes() == (50, 5, 1)
     assert t30.pyramid.layer_sizes() == (150, 5, 1)
@@ -21,6 +21,10 @@ def test_the_shipped_configs_load_and_have_the_papers_shapes():
         assert node.spec["agent"]["config"]["buffer_size"] == 10_000_000
         assert node.spec["agent"]["config"]["batch_size"] == 1024
     assert len(load_experiment("demo").test_pyramid().base_configurations()) > 0
+    nav = load_experiment("demo_nav")  # placeholders until its dataset is built
+    assert nav.env_factory == "endonav.devicesim.env:make_env"
+    assert nav.pyramid.layer_sizes() == (9, 3, 1)
+    assert len(nav.test_pyramid().dimensions[0].values) == 1
 
 
 def test_dry_run_prints_the_graph_the_total_steps_and_the_projected_time(capsys):
