@@ -44,7 +44,8 @@ def load_trees(seeds, real, drop=()):
 
 
 def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu", seed=0,
-         hold=5, check_every=1, initial=(40.0, 30.0), config=None, max_inserted=None):
+         hold=5, check_every=1, initial=(40.0, 30.0), config=None, max_inserted=None,
+         friction=0.1):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -56,7 +57,7 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
 
     devs = [GUIDEWIRE_0035] if devices == "wire" else [GUIDEWIRE_0035, MP_CATHETER_0441]
     nd = len(devs)
-    b = ModelBuilder(devs, initial_inserted=list(initial[:nd]))
+    b = ModelBuilder(devs, initial_inserted=list(initial[:nd]), friction=friction)
     tubes = [TubeSet.from_vessel_tree(t) for t in trees]
     ids = [b.add_vasculature(t) for t in tubes]
     env_vasc = [i for i in ids for _ in range(envs_per_patient)]
@@ -103,8 +104,10 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                     worst_where = {"step": step, "env": e, "vertex": k,
                                    "inserted": ins.reshape(ne, nd)[e].tolist()}
     elapsed = time.perf_counter() - t0
-    return {"steps": steps, "envs": ne, "patients": [getattr(t, "name", "?") for t in trees],
-            "devices": devices, "config": repr(solver.config), "faults": faults, "max_penetration_mm": worst,
+    names = [getattr(t, "name", "?") for t in trees]
+    return {"steps": steps, "envs": ne, "patients": names,
+            "devices": devices, "config": repr(solver.config), "faults": faults,
+            "max_penetration_mm": worst,
             "worst": worst_where, "inserted_range_mm": [float(lo_len), float(hi_len)],
             "seconds_per_control_step": elapsed / steps}
 
@@ -122,6 +125,7 @@ def main(argv=None):
     ap.add_argument("--max-inserted", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--drop", nargs="*", default=[], help="leave out branches named like these")
+    ap.add_argument("--friction", type=float, default=0.1)
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--out", default=None)
@@ -135,7 +139,7 @@ def main(argv=None):
                           iterations=args.iterations or base.iterations)
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
-                  max_inserted=args.max_inserted)
+                  max_inserted=args.max_inserted, friction=args.friction)
     print(json.dumps(result, indent=1))
     if args.out:
         with open(args.out, "w") as f:
