@@ -21,7 +21,7 @@ def main() -> None:
     p.add_argument("curves", nargs="+", type=Path)
     p.add_argument("--out", type=Path, default=Path("curves.png"))
     p.add_argument("--threshold", type=float, default=None)
-    p.add_argument("--title", default="Pendulum-v1: mean evaluation return (10 episodes)")
+    p.add_argument("--title", default="Pendulum-v1: mean return of 10 evaluation episodes")
     args = p.parse_args()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     colours = {"tdmpc2": "tab:blue", "sac": "tab:orange"}
@@ -36,15 +36,16 @@ def main() -> None:
             marker="o",
             ms=3,
             color=colours.get(run["algo"]),
-            label=f"{run['algo']} seed {run['seed']}",
+            label=f"{run['algo']} seed {run['seed']} ({path.parent.name})",
             alpha=0.85,
+            ls="--" if "cpu" in path.parent.name and run["algo"] == "tdmpc2" else "-",
         )
         train = [r for r in run["curve"] if "train_return" in r]
         ax.plot(
             [r["step"] for r in train],
             [r["train_return"] for r in train],
             lw=0.6,
-            color=colours.get(run["algo"]),
+            color=colours.get(run["algo"], "grey"),
             alpha=0.25,
         )
     if args.threshold is not None:
