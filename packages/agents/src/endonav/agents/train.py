@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .buffer import ReplayBuffer
+from .buffer import ReplayBuffer, _atomic_dir
 from .checkpoint import CheckpointError, load_state, save_state
 from .config import SACConfig, TDMPC2Config
 from .sac import SAC
@@ -76,7 +76,7 @@ class Trainer:
         eval_every: int = 2000,
         eval_episodes: int = 10,
         device: str = "cpu",
-        buffer_device: str = "cpu",
+        buffer_device: str = "auto",
         log=print,
         env_kwargs: dict | None = None,
     ):
@@ -266,8 +266,9 @@ class Trainer:
             },
             "torch_rng": torch.get_rng_state(),
         }
-        save_state(path / "state", tree)
-        self.buffer.save(path / "buffer")
+        with _atomic_dir(path) as tmp:  # state and buffer replace the old checkpoint together
+            save_state(tmp / "state", tree)
+            self.buffer.save(tmp / "buffer")
         return path
 
     def load_checkpoint(self, path: str | Path) -> None:
@@ -334,6 +335,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--checkpoint-every", type=int, default=0, help="0: only at the end")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--buffer-device", default="auto", help="auto: GPU if it fits, else host")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument(
         "--stop-at-return",
@@ -365,6 +367,7 @@ def main(argv: list[str] | None = None) -> dict:
             args.eval_every,
             args.eval_episodes,
             args.device,
+            buffer_device=args.buffer_device,
             log=progress.console.print,
         )
         if args.resume:
