@@ -5,7 +5,10 @@
 
 Every environment draws, every ``--hold`` control steps, a new action per device: translation
 uniform in [-40, 40] mm/s and rotation uniform in [-180, 180] deg/s (the paper's bounds).
-Reported: faults (environments flagged non-finite or blown up; a faulted environment is reset
+Episodes start like the navigation env's: with ``--reset path`` (default) every environment
+is laid along ``centerline_path(tree, target)`` to a random centerline point, the wire inserted
+over 40-90% of that path and the catheter 10 mm behind it; ``--reset straight`` lays them
+straight along the access axis (40 / 30 mm). Reported: faults (environments flagged non-finite or blown up; a faulted environment is reset
 and counted), the worst penetration of any vertex beyond the device's own radius (checked with
 the brute-force NumPy distance every ``--check-every`` steps), the inserted-length range
 visited, and the wall time per control step.
@@ -43,9 +46,25 @@ def load_trees(seeds, real, drop=()):
     return trees
 
 
+def random_start(tree, rng, n_devices, min_path=60.0):
+    """(path polyline, inserted lengths) for one episode start along the centerline to a
+    random target: the wire over 40-90% of the path, the catheter 10 mm behind it."""
+    from endonav.devicesim import centerline_path
+
+    for _ in range(100):
+        br = tree.branches[int(rng.integers(len(tree.branches)))]
+        target = br.points[int(rng.integers(len(br.points)))]
+        path = centerline_path(tree, target=target)
+        arc = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+        if arc >= min_path:
+            wire = float(rng.uniform(0.4, 0.9)) * arc
+            return path, [wire, max(wire - 10.0, 5.0)][:n_devices]
+    raise ValueError(f"no centerline path of {min_path} mm in {getattr(tree, 'name', '?')}")
+
+
 def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu", seed=0,
          hold=5, check_every=1, initial=(40.0, 30.0), config=None, max_inserted=None,
-         friction=0.1):
+         friction=0.1, reset="path"):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -68,7 +87,19 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
     control = model.control()
     rng = np.random.default_rng(seed)
     ne = model.n_envs
+
+    def restart(envs):
+        if reset != "path":
+            reset_envs(model, state, envs=envs, inserted_length=list(initial[:nd]))
+            return
+        for e in envs:
+            path, lengths = random_start(trees[env_vasc[e]], rng, nd)
+            reset_envs(model, state, envs=[e], inserted_length=lengths, path_points=path)
+
+    restart(range(ne))
     radius = np.concatenate([np.full(dv.n_vertices, dv.radius) for dv in devs])
+    names = [getattr(t, "name", "?") for t in trees]
+    fault_log = []
     faults = 0
     worst = 0.0
     worst_where = None
@@ -88,9 +119,21 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
         if fault.any():
             bad = np.flatnonzero(fault)
             faults += len(bad)
-            print(f"step {step}: fault in envs {bad.tolist()} inserted "
-                  f"{state.inserted_length.numpy().reshape(ne, nd)[bad].tolist()}", flush=True)
-            reset_envs(model, state, envs=bad, inserted_length=list(initial[:nd]))
+            x = state.positions.numpy().reshape(ne, -1, 3)
+            u = state.material_coords.numpy().reshape(ne, -1)
+            for e in bad:
+                why = []
+                for d, dv in enumerate(devs):
+                    sl = model.device_slice(d)
+                    strain = np.linalg.norm(np.diff(x[e, sl], axis=0), axis=1) / np.diff(
+                        u[e, sl])
+                    why.append(f"{dv.name}: max stretch {np.nanmax(strain):.2f} at segment "
+                               f"{int(np.nanargmax(strain))}")
+                print(f"step {step}: fault in env {e} ({names[env_vasc[e]]}) inserted "
+                      f"{state.inserted_length.numpy().reshape(ne, nd)[e].tolist()}; "
+                      + "; ".join(why), flush=True)
+            fault_log.extend(int(e) for e in bad)
+            restart(bad)
             continue
         ins = state.inserted_length.numpy()
         lo_len, hi_len = min(lo_len, ins.min()), max(hi_len, ins.max())
@@ -104,8 +147,9 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                     worst_where = {"step": step, "env": e, "vertex": k,
                                    "inserted": ins.reshape(ne, nd)[e].tolist()}
     elapsed = time.perf_counter() - t0
-    names = [getattr(t, "name", "?") for t in trees]
-    return {"steps": steps, "envs": ne, "patients": names,
+    per_patient = {names[v]: sum(env_vasc[e] == v for e in fault_log) for v in ids}
+    return {"steps": steps, "envs": ne, "patients": names, "reset": reset,
+            "faults_per_patient": per_patient,
             "devices": devices, "config": repr(solver.config), "faults": faults,
             "max_penetration_mm": worst,
             "worst": worst_where, "inserted_range_mm": [float(lo_len), float(hi_len)],
@@ -128,6 +172,8 @@ def main(argv=None):
     ap.add_argument("--friction", type=float, default=0.1)
     ap.add_argument("--substeps", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None)
+    ap.add_argument("--reset", choices=["path", "straight"], default="path")
+    ap.add_argument("--contact-filter", type=float, default=None)
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -136,10 +182,12 @@ def main(argv=None):
     trees = load_trees(args.patients, args.real, args.drop)
     base = SolverConfig()
     config = SolverConfig(substeps=args.substeps or base.substeps,
-                          iterations=args.iterations or base.iterations)
+                          iterations=args.iterations or base.iterations,
+                          contact_filter=(base.contact_filter if args.contact_filter is None
+                                          else args.contact_filter))
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
-                  max_inserted=args.max_inserted, friction=args.friction)
+                  max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)
     print(json.dumps(result, indent=1))
     if args.out:
         with open(args.out, "w") as f:

@@ -163,7 +163,6 @@ def contain_vertices(
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     contact_normal: wp.array(dtype=wp.vec3),
-    wall_push: wp.array(dtype=float),
 ):
     """Keep every vertex on the inner side of its contact plane, with Coulomb friction.
     Records the normal of touching vertices (zero elsewhere) for the next rod solve, which
@@ -175,19 +174,19 @@ def contain_vertices(
     pl = vertex_plane[tid]
     nrm = wp.vec3(pl[0], pl[1], pl[2])
     contact_normal[tid] = wp.vec3(0.0)
-    push = wall_push[tid]
-    wall_push[tid] = 0.0
     if wp.length_sq(nrm) < 0.5:
         return
     p = x[tid]
     depth = wp.dot(nrm, p) - pl[3]
-    # normal push of this iteration: what the rod solve held back (the wall took it) plus the
-    # projection below; Coulomb friction may cancel mu times that of the tangential motion
+    # Coulomb friction may cancel mu times this contact's normal correction (the projection
+    # depth) of the tangential motion. The rod solve's held-back normal motion is not
+    # counted: it pinned resting shafts (README, Wall)
+    push = float(0.0)
     if depth > -CONTACT_SKIN:
         contact_normal[tid] = nrm
     if depth > 0.0:
         p = p - depth * nrm
-        push += depth
+        push = depth
     if push > 0.0 and depth > -CONTACT_SKIN:
         disp = p - x_prev[tid]
         tang = disp - wp.dot(disp, nrm) * nrm

@@ -567,7 +567,6 @@ def solve_rods(
     q: wp.array(dtype=wp.quat),
     lam: wp.array(dtype=wp.spatial_vectord),
     contact_normal: wp.array(dtype=wp.vec3),
-    wall_push: wp.array(dtype=float),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
 ):
@@ -660,10 +659,11 @@ def solve_rods(
                 # active set changes for the next iteration only
                 into = wp.dot(nrm, dx)
                 dx = dx - F64(beta) * into * nrm
-                if wp.dot(nrm, force) > D0:
-                    if into > D0:  # the wall took this normal push
-                        wall_push[vb + j] = wall_push[vb + j] + float(F64(beta) * into)
-                else:
+                # friction takes its limit from the wall's projection alone (contain_vertices):
+                # counting either the normal displacement held back here or w lambda_n (the
+                # rod's force as a free-substep displacement, huge for a quasi-static rod)
+                # pinned resting shafts (README, Wall)
+                if wp.dot(nrm, force) <= D0:
                     contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
             x[vb + j] = x[vb + j] + wp.vec3(dx)
         wt_j = inverse_inertia(dev, d, u, vb, j, n)

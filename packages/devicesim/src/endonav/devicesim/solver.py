@@ -73,7 +73,6 @@ class SolverCosseratDirect:
             self._g = wp.zeros(ns, dtype=wp.spatial_matrixd)
             self._y = wp.zeros(ns, dtype=wp.spatial_vectord)
             self._contact_normal = wp.zeros(nv, dtype=wp.vec3)
-            self._wall_push = wp.zeros(nv, dtype=float)
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
             self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
         self._params_dt = None
@@ -126,7 +125,7 @@ class SolverCosseratDirect:
                 wp.launch(rk.solve_rods, n_rods, device=dev, inputs=[
                     m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
                     s.material_coords, s.positions, s.orientations, self._lam,
-                    self._contact_normal, self._wall_push, self._g, self._y])
+                    self._contact_normal, self._g, self._y])
                 if m.coaxial is not None:
                     inner, outer, clearance = m.coaxial
                     wp.launch(ck.couple_coaxial, m.n_envs, device=dev, inputs=[
@@ -135,7 +134,7 @@ class SolverCosseratDirect:
                 if walled:
                     wp.launch(ck.contain_vertices, n_vert, device=dev, inputs=[
                         m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
-                        self._x_prev, s.positions, self._contact_normal, self._wall_push])
+                        self._x_prev, s.positions, self._contact_normal])
                     for parity in (0, 1):
                         wp.launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                             m.layout, m.dev, s.fault, parity, self._segment_plane,
