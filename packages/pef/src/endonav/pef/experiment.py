@@ -160,7 +160,7 @@ def shipped_configs() -> list[str]:
 
 def config_path(name_or_path: str) -> Path:
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
+    if p.suffix == ".toml" or p.is_file():  # a folder called "demo" is not a config
         if not p.is_file():
             raise ExperimentError(f"{p}: no such config file")
         return p
