@@ -3,6 +3,9 @@ import torch
 
 from endonav.agents.config import SACConfig, TDMPC2Config
 
+# The test models are tiny: one thread is as fast, and it does not fight other jobs for cores.
+torch.set_num_threads(1)
+
 
 @pytest.fixture(autouse=True)
 def _seeded():
