@@ -174,6 +174,7 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--reset", choices=["path", "straight"], default="path")
     ap.add_argument("--contact-filter", type=float, default=None)
+    ap.add_argument("--damping", type=float, default=None, help="1/s, linear (SolverConfig)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -184,7 +185,9 @@ def main(argv=None):
     config = SolverConfig(substeps=args.substeps or base.substeps,
                           iterations=args.iterations or base.iterations,
                           contact_filter=(base.contact_filter if args.contact_filter is None
-                                          else args.contact_filter))
+                                          else args.contact_filter),
+                          damping=base.damping if args.damping is None else args.damping,
+                          angular_damping=max(base.angular_damping, args.damping or 0.0))
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
                   max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)

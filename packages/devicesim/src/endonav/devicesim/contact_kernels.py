@@ -1,5 +1,5 @@
 """Warp kernels of the contacts: vessel-wall containment with Coulomb friction, and the
-coaxial coupling that keeps the guidewire inside the catheter's lumen.
+coaxial coupling that carries the guidewire inside the catheter as one combined rod.
 
 Both are position-based projections (Mueller et al. 2007, Macklin et al. 2014 for the
 friction): after the rod solve, every vertex and every segment midpoint whose distance to the
@@ -116,19 +116,34 @@ def find_contacts(
     vertex_plane: wp.array(dtype=wp.vec4),
     segment_plane: wp.array(dtype=wp.vec4),
     contact_normal: wp.array(dtype=wp.vec3),
+    refresh: int,
 ):
     """Contact generation, once per substep from the positions at its start: every vertex and
     every segment midpoint within ``CONTACT_RANGE`` of the wall gets the wall's tangent plane
     there, (n, c) with the condition n . p <= c (n outward, the device radius included).
     Within the substep the iterations keep the rod on the inner side of these planes. One
     fixed plane per point per substep means a point in the crease where two tubes meet does
-    not flip between their normals from one iteration to the next (it did, and jammed)."""
+    not flip between their normals from one iteration to the next (it did, and jammed).
+
+    With ``refresh`` = 1 (after every rod solve of the substep) only points that have no plane
+    yet are looked at, from their current positions: a quasi-static rod can move millimetres
+    in one substep (a catheter tip laid straight springs to its 40 degree curve: 5.8 mm in
+    1/150 s) and would otherwise cross a wall it was more than ``CONTACT_RANGE`` from at the
+    substep's start (it did: 1.3 mm outside, then a fault). Planes once set stay fixed."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     g = walls.env_vasculature[e]
-    vertex_plane[tid] = wp.vec4(0.0)
-    segment_plane[tid] = wp.vec4(0.0)
-    contact_normal[tid] = wp.vec3(0.0)
+    has_vertex_plane = False
+    has_segment_plane = False
+    if refresh == 0:
+        vertex_plane[tid] = wp.vec4(0.0)
+        segment_plane[tid] = wp.vec4(0.0)
+        contact_normal[tid] = wp.vec3(0.0)
+    else:
+        pv = vertex_plane[tid]
+        ps = segment_plane[tid]
+        has_vertex_plane = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2] > 0.5
+        has_segment_plane = ps[0] * ps[0] + ps[1] * ps[1] + ps[2] * ps[2] > 0.5
     if g < 0 or fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
@@ -138,13 +153,16 @@ def find_contacts(
     radius = dev.radius[d]
     p = x_start[tid]
     if i < n - 1:
-        hit = wall_distance(walls, g, p, radius)
-        if hit[3] + radius > -CONTACT_RANGE:
-            nrm = wp.vec3(hit[0], hit[1], hit[2])
-            vertex_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
-                                        wp.dot(nrm, p) - hit[3] - radius)
-            if hit[3] + radius > -CONTACT_SKIN:
-                contact_normal[tid] = nrm
+        if not has_vertex_plane:
+            hit = wall_distance(walls, g, p, radius)
+            if hit[3] + radius > -CONTACT_RANGE:
+                nrm = wp.vec3(hit[0], hit[1], hit[2])
+                vertex_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
+                                            wp.dot(nrm, p) - hit[3] - radius)
+                if hit[3] + radius > -CONTACT_SKIN and refresh == 0:
+                    contact_normal[tid] = nrm
+        if has_segment_plane:
+            return
         mid = 0.5 * (p + x_start[tid + 1])
         hit = wall_distance(walls, g, mid, radius)
         if hit[3] + radius > -CONTACT_RANGE:
@@ -253,85 +271,51 @@ def segment_at(u: wp.array(dtype=float), vb: int, n: int, uq: float):
     return lo
 
 
-@wp.func
-def couple_point(
-    x: wp.array(dtype=wp.vec3),
-    u: wp.array(dtype=float),
-    pi: int,
-    w_p: float,
-    ob: int,
-    on: int,
-    u_other: float,
-    clearance: float,
-    other_pinned_last: int,
-):
-    """Pull point x[pi] and the other rod's nearby segment together until their distance is at
-    most the clearance. ob, on: vertex base and count of the other rod."""
-    k0 = segment_at(u, ob, on, u_other)
-    p = x[pi]
-    best_k = int(-1)
-    best_t = float(0.0)
-    best_d = float(1.0e30)
-    for dk in range(3):
-        k = k0 - 1 + dk
-        if k >= 0 and k < on - 1:
-            a = x[ob + k]
-            b = x[ob + k + 1]
-            e = b - a
-            t = wp.clamp(wp.dot(p - a, e) / wp.max(wp.dot(e, e), 1.0e-12), 0.0, 1.0)
-            dd = wp.length(p - (a + t * e))
-            if dd < best_d:
-                best_d = dd
-                best_k = k
-                best_t = t
-    if best_k >= 0 and best_d > clearance:
-        a = x[ob + best_k]
-        b = x[ob + best_k + 1]
-        c = a + best_t * (b - a)
-        nrm = (p - c) / best_d
-        w_a = 1.0
-        w_b = 1.0
-        if best_k + 1 == on - 1 and other_pinned_last != 0:
-            w_b = 0.0
-        denom = w_p + (1.0 - best_t) * (1.0 - best_t) * w_a + best_t * best_t * w_b
-        if denom > 1.0e-12:
-            dlam = (best_d - clearance) / denom
-            x[pi] = p - (w_p * dlam) * nrm
-            x[ob + best_k] = a + ((1.0 - best_t) * w_a * dlam) * nrm
-            x[ob + best_k + 1] = b + (best_t * w_b * dlam) * nrm
-
-
 @wp.kernel
-def couple_coaxial(
+def carry_inner(
     layout: Layout,
     dev: Devices,
     fault: wp.array(dtype=wp.int32),
     inner: int,
     outer: int,
-    clearance: float,
     inserted: wp.array(dtype=float),
+    rotation: wp.array(dtype=float),
     u: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    slaved: wp.array(dtype=wp.int32),
 ):
-    """Wire (inner) inside the catheter (outer), one thread per environment (Gauss-Seidel).
-    Points are matched by their arc length from the insertion point, where both devices enter
-    on the same axis; only the lateral distance is constrained, so the wire slides freely."""
-    e = wp.tid()
+    """Coaxial devices as one combined rod where both are inside: every vertex of the inner
+    device (the wire) that lies inside the outer one (the catheter) is put on the catheter's
+    centreline at the same arc length from the insertion point (both enter on one axis), and
+    each such segment takes the catheter's frame turned by the wire's own rotation relative to
+    the catheter (the wire turns freely in the lumen). Flagged vertices and segments have no
+    mobility in the wire's rod solve; the catheter's solve carries their bending stiffness
+    and rest curvature (block_jacobian). One thread per inner-device vertex."""
+    tid = wp.tid()
+    ni = dev.n_vertices[inner]
+    e = tid / ni
+    i = tid - e * ni
     if fault[e] != 0:
         return
-    li = inserted[e * layout.n_devices + inner]
-    lo = inserted[e * layout.n_devices + outer]
-    ni = dev.n_vertices[inner]
-    no = dev.n_vertices[outer]
     ib = e * layout.vertices_per_env + dev.vertex_offset[inner]
     ob = e * layout.vertices_per_env + dev.vertex_offset[outer]
-    # inner-rod points inside the outer rod's span
-    for i in range(ni - 1):
-        s = li - u[ib + i]
-        if s < lo:
-            couple_point(x, u, ib + i, 1.0, ob, no, lo - s, clearance, 1)
-    # outer-rod points along the inner rod's span
-    for i in range(no - 1):
-        s = lo - u[ob + i]
-        if s < li:
-            couple_point(x, u, ob + i, 1.0, ib, ni, li - s, clearance, 1)
+    sib = e * layout.segments_per_env + dev.segment_offset[inner]
+    sob = e * layout.segments_per_env + dev.segment_offset[outer]
+    no = dev.n_vertices[outer]
+    li = inserted[e * layout.n_devices + inner]
+    lo = inserted[e * layout.n_devices + outer]
+    shift = li - lo  # inner material coordinate minus the outer one at the same point
+    uc = u[ib + i] - shift
+    if uc < u[ob]:  # beyond the outer device's tip: a free rod
+        slaved[ib + i] = 0
+        return
+    slaved[ib + i] = 1
+    k = segment_at(u, ob, no, uc)
+    t = wp.clamp((uc - u[ob + k]) / wp.max(u[ob + k + 1] - u[ob + k], 1.0e-9), 0.0, 1.0)
+    x[ib + i] = (1.0 - t) * x[ob + k] + t * x[ob + k + 1]
+    if i < ni - 1:
+        um = 0.5 * (u[ib + i] + u[ib + i + 1]) - shift
+        km = segment_at(u, ob, no, um)
+        turn = rotation[e * layout.n_devices + inner] - rotation[e * layout.n_devices + outer]
+        q[sib + i] = q[sob + km] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), turn)

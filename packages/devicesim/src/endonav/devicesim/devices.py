@@ -50,6 +50,9 @@ class DeviceSpec:
     h_shaft: float = 8.0
     ramp_length: float = 60.0
     min_inserted_length: float = 5.0
+    # the blood the device moves with: what fills its lumen and the added mass of what it
+    # displaces sideways (see effective_mass_per_length)
+    fluid_density: float = 1.06e-3  # g/mm^3, blood
     sources: tuple[str, ...] = field(default_factory=tuple)
 
     def __post_init__(self) -> None:
@@ -112,6 +115,18 @@ class DeviceSpec:
     @property
     def mass_per_length(self) -> float:
         return self.density * self.area
+
+    @property
+    def effective_mass_per_length(self) -> float:
+        """rho A plus the blood that moves with the device: its lumen's, and the added mass
+        of a circular cylinder moving sideways in a fluid, rho_f pi D^2 / 4 (added-mass
+        coefficient 1; Newman, Marine Hydrodynamics, 1977, sec. 4.13). For the catheter this
+        is 9x its own mass (2.1e-3 vs 2.4e-4 g/mm), for the wire 1.2x. The simulated rod is
+        quasi-static, so this only sets how far a released curve springs in one substep:
+        with the bare polymer mass a catheter tip laid straight jumped 5.8 mm in 1/150 s and
+        faulted (README, Wall)."""
+        return self.mass_per_length + self.fluid_density * math.pi / 4 * (
+            self.inner_diameter**2 + self.outer_diameter**2)
 
 
 MAX_TIP_ARCS = 4

@@ -38,7 +38,8 @@ class Devices:
     axial_stiffness: wp.array(dtype=float)  # E A
     bending_stiffness: wp.array(dtype=float)  # E I
     torsional_stiffness: wp.array(dtype=float)  # G J
-    mass_per_length: wp.array(dtype=float)  # rho A
+    mass_per_length: wp.array(dtype=float)  # rho A + the blood moving with it
+    fluid_area_mass: wp.array(dtype=float)  # rho_f A: the lumen blood a wire displaces
     inertia_per_length: wp.array(dtype=float)  # rho I (about d1, d2; 2 rho I about d3)
     h_tip: wp.array(dtype=float)
     h_shaft: wp.array(dtype=float)
@@ -67,6 +68,8 @@ class Params:
     max_speed: float  # mm/s: faster than this is a fault
     max_stretch: float  # segment length / rest length beyond this is a fault
     contact_filter: float  # 0..1: how much a touching vertex is held along the wall normal
+    coax_inner: int  # device running inside the other (the wire), -1: no coaxial pair
+    coax_outer: int  # the device around it (the catheter)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -164,13 +167,6 @@ def tip_turning(dev: Devices, d: int, u: float):
         if b > a:
             k_total += dev.arc_curvature[i] * wp.max(0.0, wp.min(u, b) - a)
     return k_total
-
-
-@wp.func
-def rest_relative_rotation(dev: Devices, d: int, m_j: float, m_k: float):
-    """r0 = q_j* q_{j+1} at rest, between segment midpoints m_j (distal) and m_k."""
-    phi = tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j)
-    return wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), phi)
 
 
 @wp.func
@@ -494,7 +490,8 @@ class BlockJacobian:
 @wp.func
 def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
                    q: wp.array(dtype=wp.quat), u: wp.array(dtype=float), vb: int, sb: int,
-                   j: int, n: int, pin_q: wp.quat):
+                   j: int, n: int, pin_q: wp.quat, inner_inserted: float,
+                   outer_inserted: float):
     """Violations and Jacobians of block j. The last block bends against the clamp frame at
     the insertion point (a ghost segment outside the patient, of zero length and infinite
     inertia), so that the clamp sits at the proximal vertex itself."""
@@ -515,8 +512,24 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
         l_k = u[vb + j + 2] - u[vb + j + 1]
         q_k = q[sb + j + 1]
     l_m = D_HALF * (l_j + F64(l_k))
-    r0 = wp.quatd(rest_relative_rotation(dev, d, u[vb + j] + 0.5 * float(l_j),
-                                         u[vb + j + 1] + 0.5 * l_k))
+    m_j = u[vb + j] + 0.5 * float(l_j)
+    m_k = u[vb + j + 1] + 0.5 * l_k
+    ei = F64(dev.bending_stiffness[d])
+    gj = F64(dev.torsional_stiffness[d])
+    phi = tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j)
+    if d == params.coax_outer and inner_inserted - (outer_inserted - u[vb + j + 1]) > 0.0:
+        # the inner device runs through this joint: one combined rod (SOFA BeamAdapter's
+        # InterventionalRadiologyController). Two coincident rods forced onto one centerline
+        # are in equilibrium with EI_c + EI_w and the stiffness-weighted rest curvature
+        # (EI_c k_c + EI_w k_w) / (EI_c + EI_w). The inner material point at the same arc from
+        # the insertion point is u_w = u_c + (L_w - L_c).
+        di = params.coax_inner
+        ei_w = F64(dev.bending_stiffness[di])
+        shift = inner_inserted - outer_inserted
+        phi_w = tip_turning(dev, di, m_k + shift) - tip_turning(dev, di, wp.max(m_j + shift, 0.0))
+        phi = float((ei * F64(phi) + ei_w * F64(phi_w)) / (ei + ei_w))
+        ei = ei + ei_w
+    r0 = wp.quatd(wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), phi))
     r = wp.quat_inverse(qj) * wp.quatd(q_k)
     sgn = D1
     if wp.dot(r, r0) < D0:
@@ -526,31 +539,47 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
     eye = wp.identity(n=3, dtype=wp.float64)
     bj.ba = (-D_HALF * sgn) * (r[3] * eye - skew_d(rv))
     bj.bb = (D_HALF * sgn) * (r[3] * eye + skew_d(rv))
-    ei = F64(dev.bending_stiffness[d])
-    gj = F64(dev.torsional_stiffness[d])
     bj.alpha_b = wp.vec3d(l_m / (D4 * ei * dt2), l_m / (D4 * ei * dt2), l_m / (D4 * gj * dt2))
     return bj
 
 
 @wp.func
-def inverse_inertia(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, j: int, n: int):
-    """Body-frame inverse rotational inertia of segment j (zero for the clamp frame)."""
+def inverse_inertia(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, j: int, n: int,
+                    slaved: wp.array(dtype=wp.int32)):
+    """Body-frame inverse rotational inertia of segment j (zero for the clamp frame and for a
+    segment of the inner device lying inside the outer one: it is carried by it)."""
     if j >= n - 1:
+        return wp.mat33d()
+    if slaved[vb + j] != 0 and slaved[vb + j + 1] != 0:
         return wp.mat33d()
     inertia = F64(dev.inertia_per_length[d]) * F64(u[vb + j + 1] - u[vb + j])
     return wp.mat33d(D1 / inertia, D0, D0, D0, D1 / inertia, D0, D0, D0, D_HALF / inertia)
 
 
 @wp.func
+def carried_mass_factor(dev: Devices, params: Params, d: int, u_i: float, l_in: float,
+                        l_out: float):
+    """Mass of the outer device's vertex relative to its own: where the inner device is
+    inside, the combined rod carries the wire too (in place of the lumen's blood)."""
+    if d != params.coax_outer or l_in - (l_out - u_i) <= 0.0:
+        return 1.0
+    di = params.coax_inner
+    own = dev.mass_per_length[d]
+    # the wire's own added mass and the lumen blood it displaces are both not carried
+    return (own + dev.mass_per_length[di] - 2.0 * dev.fluid_area_mass[di]) / own
+
+
+@wp.func
 def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
-                 contact_normal: wp.array(dtype=wp.vec3), beta: float):
+                 contact_normal: wp.array(dtype=wp.vec3), beta: float,
+                 slaved: wp.array(dtype=wp.int32), carried: float):
     """Inverse mass matrix of vertex i (zero for the pinned proximal one). With beta > 0 a
     vertex touching the wall is held along the wall normal inside the rod solve (constraint
     filtering, Baraff and Witkin 1998)."""
-    if i >= n - 1:
+    if i >= n - 1 or slaved[vb + i] != 0:
         return wp.mat33d()
     nrm = wp.vec3d(contact_normal[vb + i])
-    w = D1 / F64(vertex_mass(dev, d, u, vb, i, n))
+    w = D1 / F64(vertex_mass(dev, d, u, vb, i, n) * carried)
     return w * (wp.identity(n=3, dtype=wp.float64) - F64(beta) * wp.outer(nrm, nrm))
 
 
@@ -567,15 +596,23 @@ def solve_rods(
     q: wp.array(dtype=wp.quat),
     lam: wp.array(dtype=wp.spatial_vectord),
     contact_normal: wp.array(dtype=wp.vec3),
+    inserted: wp.array(dtype=float),
+    slaved: wp.array(dtype=wp.int32),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
+    phase: int,
 ):
     """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
-    (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda."""
+    (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda.
+    ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner device and
+    2 only the inner one, so that the wire's free part is solved after the catheter that
+    carries the rest of it has moved."""
     rod = wp.tid()
     e = rod / layout.n_devices
     d = rod - e * layout.n_devices
     if fault[e] != 0:
+        return
+    if (phase == 1 and d == params.coax_inner) or (phase == 2 and d != params.coax_inner):
         return
     n = dev.n_vertices[d]
     ns = n - 1
@@ -585,17 +622,24 @@ def solve_rods(
     eye = wp.identity(n=3, dtype=wp.float64)
     zero3 = wp.mat33d()
     pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
+    l_in = float(0.0)
+    l_out = float(0.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
 
-    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q)
+    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out)
     nxt = cur
     g_prev = wp.spatial_matrixd()
     y_prev = wp.spatial_vectord()
     u_prev = wp.spatial_matrixd()  # U_{j-1}
     for j in range(ns):
-        wt_j = inverse_inertia(dev, d, u, vb, j, n)
-        wt_k = inverse_inertia(dev, d, u, vb, j + 1, n)
-        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta)
-        w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta)
+        wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
+        wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
+        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta, slaved,
+                           carried_mass_factor(dev, params, d, u[vb + j], l_in, l_out))
+        w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta, slaved,
+                           carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
         ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
             + cur.js * wt_j * wp.transpose(cur.js)
         sbm = cur.js * wt_j * wp.transpose(cur.ba)
@@ -607,7 +651,7 @@ def solve_rods(
                        -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
         u_j = wp.spatial_matrixd()
         if j + 1 < ns:
-            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q)
+            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out)
             ul = (-cur.inv_l * nxt.inv_l) * w_k
             ll = cur.bb * wt_k * wp.transpose(nxt.js)
             lr = cur.bb * wt_k * wp.transpose(nxt.ba)
@@ -641,14 +685,17 @@ def solve_rods(
     lam_s_prev = wp.vec3d()
     inv_l_prev = D0
     for j in range(ns):
-        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q)
+        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out)
         dl = scratch_y[sb + j]
         lam[sb + j] = lam[sb + j] + dl
         dls = top3_d(dl)
         dlb = bottom3_d(dl)
         if j < n - 1:
             # unconstrained update of vertex j, then the wall's part of it (normal frozen)
-            w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n))
+            w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
+                dev, params, d, u[vb + j], l_in, l_out))
+            if slaved[vb + j] != 0:
+                w_free = D0
             nrm = wp.vec3d(contact_normal[vb + j])
             held = beta > 0.0 and wp.length_sq(nrm) > D_HALF
             dx = w_free * (bj.inv_l * dls - inv_l_prev * dls_prev)
@@ -666,7 +713,7 @@ def solve_rods(
                 if wp.dot(nrm, force) <= D0:
                     contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
             x[vb + j] = x[vb + j] + wp.vec3(dx)
-        wt_j = inverse_inertia(dev, d, u, vb, j, n)
+        wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
         dth = wt_j * (wp.transpose(bj.js) * dls + wp.transpose(bj.ba) * dlb
                       + wp.transpose(bb_prev) * dlb_prev)
         q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))

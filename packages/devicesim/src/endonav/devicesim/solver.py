@@ -6,9 +6,13 @@ Per substep (each line one kernel launch over all environments):
   2. predict               explicit prediction of positions and orientations, damping
   3. repeat ``iterations`` times:
        solve_rods          direct block-tridiagonal XPBD solve of each rod
-       couple_coaxial      wire inside the catheter lumen
+       find_contacts       planes for points that came near the wall during the solve
        contain_vertices    vessel wall + Coulomb friction
        contain_midpoints   (even, odd) segments may not cut the wall either
+       (with a coaxial pair: solve_rods for the catheter, carry_inner, solve_rods for
+       the wire's free part)
+       carry_inner         the wire inside the catheter rides on its centreline (one
+                           combined rod there; also once before the first iteration)
   4. update_velocities     v = dx / dt, omega from dq; fault flags
 
 The launch sequence is fixed, so ``capture_graph`` can record a whole control step.
@@ -75,6 +79,7 @@ class SolverCosseratDirect:
             self._contact_normal = wp.zeros(nv, dtype=wp.vec3)
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
             self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
+            self._slaved = wp.zeros(nv, dtype=wp.int32)
         self._params_dt = None
         self._params = None
 
@@ -88,6 +93,10 @@ class SolverCosseratDirect:
             p.max_speed = self.config.max_speed
             p.max_stretch = self.config.max_stretch
             p.contact_filter = self.config.contact_filter
+            inner, outer = (self.model.coaxial[:2] if self.model.coaxial is not None
+                            else (-1, -1))
+            p.coax_inner = int(inner)
+            p.coax_outer = int(outer)
             self._params, self._params_dt = p, dt_sub
         return self._params
 
@@ -120,18 +129,22 @@ class SolverCosseratDirect:
             if walled:
                 wp.launch(ck.find_contacts, n_vert, device=dev, inputs=[
                     m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
-                    self._segment_plane, self._contact_normal])
+                    self._segment_plane, self._contact_normal, 0])
+            self._carry_inner(s)
+            phases = (0,) if m.coaxial is None else (1, 2)
             for _ in range(self.config.iterations):
-                wp.launch(rk.solve_rods, n_rods, device=dev, inputs=[
-                    m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                    s.material_coords, s.positions, s.orientations, self._lam,
-                    self._contact_normal, self._g, self._y])
-                if m.coaxial is not None:
-                    inner, outer, clearance = m.coaxial
-                    wp.launch(ck.couple_coaxial, m.n_envs, device=dev, inputs=[
-                        m.layout, m.dev, s.fault, inner, outer, clearance, s.inserted_length,
-                        s.material_coords, s.positions])
+                for phase in phases:
+                    wp.launch(rk.solve_rods, n_rods, device=dev, inputs=[
+                        m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+                        s.material_coords, s.positions, s.orientations, self._lam,
+                        self._contact_normal, s.inserted_length, self._slaved, self._g,
+                        self._y, phase])
+                    if phase == 1:
+                        self._carry_inner(s)  # the catheter moved: carry the wire with it
                 if walled:
+                    wp.launch(ck.find_contacts, n_vert, device=dev, inputs=[
+                        m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
+                        self._segment_plane, self._contact_normal, 1])
                     wp.launch(ck.contain_vertices, n_vert, device=dev, inputs=[
                         m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
                         self._x_prev, s.positions, self._contact_normal])
@@ -139,9 +152,20 @@ class SolverCosseratDirect:
                         wp.launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                             m.layout, m.dev, s.fault, parity, self._segment_plane,
                             s.positions, self._contact_normal])
+                self._carry_inner(s)
             wp.launch(rk.update_velocities, n_vert, device=dev, inputs=[
                 m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
                 s.material_coords, s.velocities, s.angular_velocities, s.fault])
+
+    def _carry_inner(self, s: State) -> None:
+        m = self.model
+        if m.coaxial is None:
+            return
+        inner, outer, _ = m.coaxial
+        wp.launch(ck.carry_inner, m.n_envs * m.devices[inner].n_vertices, device=m.device,
+                  inputs=[m.layout, m.dev, s.fault, inner, outer, s.inserted_length,
+                          s.rotation, s.material_coords, s.positions, s.orientations,
+                          self._slaved])
 
     def capture_graph(self, state: State, control: Control, dt: float = CONTROL_DT):
         """Record one in-place control step as a CUDA graph; replay with ``wp.capture_launch``."""
