@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from endonav.agents.buffer import fuse
 from endonav.agents.checkpoint import CheckpointError, load_state, save_state
 from endonav.agents.train import Trainer, main
 
@@ -201,3 +202,42 @@ def test_command_line_trains_tdmpc2(tmp_path):
     curve = json.loads((out / "curve.json").read_text())
     assert curve["config"]["adaptive_horizon"] is True
     assert curve["curve"][-1]["mean_horizon"] >= 3  # the horizon used is logged
+
+
+def test_a_fused_buffer_initialises_a_multitask_agents_replay(tmp_path):
+    cfg = tiny_tdmpc2(num_tasks=2)
+    for task in (0, 1):  # two base agents, each on its own configuration
+        t = Trainer(
+            "tdmpc2",
+            "Pendulum-v1",
+            task,
+            tmp_path / f"n{task}",
+            cfg=cfg,
+            eval_every=10**9,
+            eval_episodes=1,
+            log=lambda *a: None,
+            env_kwargs=ENV,
+            task_ids=[task],
+        )
+        t.run(40)
+        t.buffer.flush()
+        t.buffer.save(tmp_path / f"n{task}" / "buffer")
+    fuse([tmp_path / "n0" / "buffer", tmp_path / "n1" / "buffer"], tmp_path / "fused")
+    top = Trainer(
+        "tdmpc2",
+        "Pendulum-v1",
+        5,
+        tmp_path / "top",
+        num_envs=2,
+        cfg=cfg,
+        eval_every=10**9,
+        eval_episodes=2,
+        log=lambda *a: None,
+        env_kwargs=ENV,
+        task_ids=[0, 1],
+        init_buffer=tmp_path / "fused",
+    )
+    assert len(top.buffer) == 80 and set(top.buffer.column("task_id")) == {0, 1}
+    top.run(40)
+    assert len(top.buffer) == 120 and top.agent.num_updates > 0
+    assert top.buffer.column("task_id")[-40:].tolist().count(1) == 20

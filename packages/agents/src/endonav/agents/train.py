@@ -79,7 +79,12 @@ class Trainer:
         buffer_device: str = "auto",
         log=print,
         env_kwargs: dict | None = None,
+        task_ids: np.ndarray | None = None,
+        init_buffer: str | Path | None = None,
     ):
+        """`task_ids` [num_envs]: the task (configuration) id of each environment, passed to the
+        agent and stored with every transition. `init_buffer`: a saved (e.g. fused) buffer that
+        initialises the replay (PEF: a layer's agent starts from its children's fusion)."""
         self.algo, self.env_id, self.seed, self.out = algo, env_id, seed, Path(out)
         self.num_envs, self.eval_every, self.eval_episodes = num_envs, eval_every, eval_episodes
         self.log = log
@@ -94,9 +99,17 @@ class Trainer:
             self.env_kwargs.get("max_episode_steps") or gym.spec(env_id).max_episode_steps or 1000
         )
         self.agent = make_agent(algo, obs_dim, action_dim, self.episode_length, cfg, device)
-        self.buffer = ReplayBuffer(
-            obs_dim, action_dim, self.agent.cfg.buffer_size, buffer_device, seed=seed
-        )
+        if init_buffer is not None:
+            self.buffer = ReplayBuffer.load(
+                init_buffer, capacity=self.agent.cfg.buffer_size, device=buffer_device, seed=seed
+            )
+        else:
+            self.buffer = ReplayBuffer(
+                obs_dim, action_dim, self.agent.cfg.buffer_size, buffer_device, seed=seed
+            )
+        if (self.buffer.obs_dim, self.buffer.action_dim) != (obs_dim, action_dim):
+            raise ValueError(f"{init_buffer}: buffer spaces do not match {env_id}'s")
+        self.task_ids = None if task_ids is None else np.asarray(task_ids, np.int32)
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.acting = self.agent.new_acting_state(num_envs)
         self.step = 0  # environment steps taken (summed over environments)
@@ -142,13 +155,13 @@ class Trainer:
                     np.float32
                 )
             else:
-                action = agent.act(self.obs, self.first, self.acting)
+                action = agent.act(self.obs, self.first, self.acting, task=self.task_ids)
                 if hasattr(self.acting, "last_horizon"):  # log the horizon each env planned with
                     self.horizon_sum += float(self.acting.last_horizon.float().sum())
                     self.horizon_count += self.num_envs
             next_obs, reward, term, trunc, _ = self.envs.step(self._to_env(action))
             next_obs = next_obs.astype(np.float32).reshape(self.num_envs, -1)
-            self.buffer.add(self.obs, action, reward, next_obs, term, trunc)
+            self.buffer.add(self.obs, action, reward, next_obs, term, trunc, self.task_ids)
             self.ep_return += reward
             self.ep_len += 1
             self.step += self.num_envs
@@ -201,7 +214,11 @@ class Trainer:
                 action = np.zeros((n, self.agent.action_dim), np.float32)
             else:
                 action = self.agent.act(
-                    obs.astype(np.float32).reshape(n, -1), first, state, eval_mode=True
+                    obs.astype(np.float32).reshape(n, -1),
+                    first,
+                    state,
+                    task=None if self.task_ids is None else np.resize(self.task_ids, n),
+                    eval_mode=True,
                 )
             obs, r, term, trunc, _ = envs.step(self._to_env(action))
             total += r * alive
@@ -336,6 +353,7 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint")
     p.add_argument("--device", default="cpu")
     p.add_argument("--buffer-device", default="auto", help="auto: GPU if it fits, else host")
+    p.add_argument("--init-buffer", default=None, help="start from this saved (fused) buffer")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     p.add_argument(
         "--stop-at-return",
@@ -369,6 +387,7 @@ def main(argv: list[str] | None = None) -> dict:
             args.device,
             buffer_device=args.buffer_device,
             log=progress.console.print,
+            init_buffer=args.init_buffer,
         )
         if args.resume:
             trainer.load_checkpoint(Path(args.out) / "checkpoint")
