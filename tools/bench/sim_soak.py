@@ -8,10 +8,11 @@ uniform in [-40, 40] mm/s and rotation uniform in [-180, 180] deg/s (the paper's
 Episodes start like the navigation env's: with ``--reset path`` (default) every environment
 is laid along ``centerline_path(tree, target)`` to a random centerline point, the wire inserted
 over 40-90% of that path and the catheter 10 mm behind it; ``--reset straight`` lays them
-straight along the access axis (40 / 30 mm). Reported: faults (environments flagged non-finite or blown up; a faulted environment is reset
-and counted), the worst penetration of any vertex beyond the device's own radius (checked with
-the brute-force NumPy distance every ``--check-every`` steps), the inserted-length range
-visited, and the wall time per control step.
+straight along the access axis (40 / 30 mm). Reported: faults (environments flagged
+non-finite or blown up; a faulted environment is reset and counted), the worst penetration of
+any vertex beyond the device's own radius (checked with the brute-force NumPy distance every
+``--check-every`` steps), the inserted-length range visited, and the wall time per control
+step.
 """
 
 from __future__ import annotations
