@@ -117,6 +117,8 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--devices", choices=["wire", "wire+catheter"], default="wire")
     ap.add_argument("--max-steps", type=int, default=None, help="default 450")
+    ap.add_argument("--iterations", type=int, default=None,
+                    help="solver iterations per substep (default SolverConfig's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -124,15 +126,19 @@ def main(argv=None) -> int:
 
     wp.config.quiet = True
     from endonav.devicesim.scripted import RandomPolicy, ScriptedPolicy
+    from endonav.devicesim.solver import SolverConfig
+
+    solver = SolverConfig() if args.iterations is None else SolverConfig(iterations=args.iterations)
 
     t0 = time.perf_counter()
     env = dataset_env(args.dataset, args.split_name, args.split, args.num_envs,
                       "eval" if args.split == "train" else "test", args.seed, args.device,
-                      NavConfig(devices=args.devices, max_steps=args.max_steps))
+                      NavConfig(devices=args.devices, max_steps=args.max_steps, solver=solver))
     policy = RandomPolicy(args.seed) if args.policy == "random" else ScriptedPolicy()
     result = evaluate(policy, env, args.episodes, args.seed)
     result.update({"policy": args.policy, "split": args.split, "split_name": args.split_name,
                    "dataset": str(args.dataset), "devices": args.devices,
+                   "substeps": solver.substeps, "iterations": solver.iterations,
                    "seconds": round(time.perf_counter() - t0, 1),
                    "targets": json.loads(env.targets.to_json())})
     print(format_table(result))
