@@ -77,11 +77,6 @@ class Params:
 
 
 @wp.func
-def skew(a: wp.vec3):
-    return wp.mat33(0.0, -a[2], a[1], a[2], 0.0, -a[0], -a[1], a[0], 0.0)
-
-
-@wp.func
 def d1_of(q: wp.quat):
     return wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
 
@@ -94,53 +89,6 @@ def d2_of(q: wp.quat):
 @wp.func
 def d3_of(q: wp.quat):
     return wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
-
-
-@wp.func
-def block66(a: wp.mat33, b: wp.mat33, c: wp.mat33, d: wp.mat33):
-    """[[a, b], [c, d]] as a 6x6 matrix."""
-    m = wp.spatial_matrix()
-    for i in range(3):
-        for j in range(3):
-            m[i, j] = a[i, j]
-            m[i, j + 3] = b[i, j]
-            m[i + 3, j] = c[i, j]
-            m[i + 3, j + 3] = d[i, j]
-    return m
-
-
-@wp.func
-def sub33(m: wp.spatial_matrix, r: int, c: int):
-    return wp.mat33(m[r, c], m[r, c + 1], m[r, c + 2],
-                    m[r + 1, c], m[r + 1, c + 1], m[r + 1, c + 2],
-                    m[r + 2, c], m[r + 2, c + 1], m[r + 2, c + 2])
-
-
-@wp.func
-def inverse66(m: wp.spatial_matrix):
-    """Inverse of an SPD 6x6 matrix through its 3x3 Schur complement."""
-    p_inv = wp.inverse(sub33(m, 0, 0))
-    q = sub33(m, 0, 3)
-    r = sub33(m, 3, 0)
-    s_inv = wp.inverse(sub33(m, 3, 3) - r * p_inv * q)
-    pq = p_inv * q
-    rp = r * p_inv
-    return block66(p_inv + pq * s_inv * rp, -pq * s_inv, -s_inv * rp, s_inv)
-
-
-@wp.func
-def top3(v: wp.spatial_vector):
-    return wp.vec3(v[0], v[1], v[2])
-
-
-@wp.func
-def bottom3(v: wp.spatial_vector):
-    return wp.vec3(v[3], v[4], v[5])
-
-
-@wp.func
-def stack6(a: wp.vec3, b: wp.vec3):
-    return wp.spatial_vector(a[0], a[1], a[2], b[0], b[1], b[2])
 
 
 @wp.func
