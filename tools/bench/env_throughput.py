@@ -1,25 +1,42 @@
-"""Navigation env steps per second against the raw physics, same model, same card.
+"""Navigation env steps per second against the raw physics, same model, same starts, same card.
 
-    python tools/bench/env_throughput.py --device cuda:0 --envs 1024 4096 --out env.json
+    python tools/bench/env_throughput.py --device cuda:0 --envs 1024 4096 16384 --out env.json
 
-Every sub-environment navigates a synthetic patient (vessel_builder.synth, --patients seeds)
-with the guidewire (--devices) under a constant push-and-turn action. Measured per row:
+Every sub-environment navigates a synthetic patient (vessel_builder.synth, ``--patients``
+seeds) with the guidewire (``--devices``) under a constant push-and-turn action. Per row and
+repeat (``--repeats``, medians reported), both columns start from the same ``env.reset(seed=r)``
+state (devices laid along the centerline paths to the episodes' start points, as the env
+does):
 
-- ``physics``: the solver's captured control step alone (``wp.capture_launch``), what
-  tools/bench/sim_throughput.py measures;
+- ``physics``: the solver's control step alone (``wp.capture_launch`` of the captured graph on
+  CUDA, ``solver.step`` on the CPU), ``--steps`` times. Faulted sub-environments stay frozen
+  here (the solver skips them), so ``fault_fraction`` -- the share of sub-environments faulted
+  by the end of the physics run -- says how much cheaper than real work that column may be;
 - ``env``: ``NavVecEnv.step`` -- action scaling, the physics step, tracked points, projection,
-  the pathlength kernel, reward, success, truncation, info, autoreset of ended episodes;
-- ``ratio`` = env / physics (issue 4 asks >= 0.8 at 4096 envs on the H100), and the resets per
-  step (a fault truncates and resets at once, so a faulting physics costs host-side resets).
+  the pathlength kernel, reward, success, truncation, info, and the autoreset of ended
+  episodes (a fault truncates and resets at once, so faulted sub-environments keep working);
+- ``ratio`` = env / physics (issue 4 asks >= 0.8 at 4096 envs on the H100), the resets per
+  env step.
+
+``--profile`` adds, for one more env step, counts of the host-side operations per step (torch
+``item``/``cpu``/``numpy``/``tolist``/``bool``, i.e. host syncs on CUDA; host-to-device
+``torch.as_tensor``/``torch.tensor`` from NumPy; Warp launches, graph launches, Warp ``numpy``
+reads) and the step's cProfile top functions. The JSON (``--out``) holds every repeat.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
+import io
 import json
+import pstats
+import statistics
 import subprocess
 import time
+from collections import Counter
 
+import numpy as np
 import torch
 import warp as wp
 
@@ -32,69 +49,179 @@ def card_name() -> str:
         return "cpu"
 
 
+def _sync(env) -> None:
+    if env.torch_device.type == "cuda":
+        torch.cuda.synchronize(env.torch_device)
+    wp.synchronize_device(env.device)
+
+
+def _physics_step(env) -> None:
+    if env._graph is not None:
+        wp.capture_launch(env._graph, stream=env._stream)
+    else:
+        env.solver.step(env.state, env.state, env.control)
+
+
+class HostOps:
+    """Counts host-side tensor/array operations while active (monkeypatched wrappers)."""
+
+    TENSOR = ("item", "cpu", "numpy", "tolist", "__bool__", "__int__", "__float__")
+
+    def __init__(self) -> None:
+        self.counts: Counter = Counter()
+        self._saved: list = []
+
+    def _wrap(self, owner, name, label, pred=None):
+        orig = getattr(owner, name)
+        counts = self.counts
+
+        def wrapper(*a, **k):
+            if pred is None or pred(*a, **k):
+                counts[label] += 1
+            return orig(*a, **k)
+
+        self._saved.append((owner, name, orig))
+        setattr(owner, name, wrapper)
+
+    def __enter__(self):
+        for n in self.TENSOR:
+            self._wrap(torch.Tensor, n, f"torch.Tensor.{n}")
+
+        def from_host(x, *a, **k):
+            return isinstance(x, (np.ndarray, list, tuple, int, float, np.generic))
+
+        self._wrap(torch, "as_tensor", "torch.as_tensor(host data)", from_host)
+        self._wrap(torch, "tensor", "torch.tensor(host data)", from_host)
+        self._wrap(wp, "launch", "wp.launch")
+        self._wrap(wp, "capture_launch", "wp.capture_launch")
+        self._wrap(wp.array, "numpy", "wp.array.numpy")
+        self._wrap(wp.array, "assign", "wp.array.assign")
+        return self
+
+    def __exit__(self, *exc):
+        for owner, name, orig in reversed(self._saved):
+            setattr(owner, name, orig)
+        return False
+
+
+def profile_step(env, act, steps: int = 3) -> dict:
+    """Host operations per env step (mean over ``steps``) and the cProfile top 12."""
+    env.step(act)
+    _sync(env)
+    prof = cProfile.Profile()
+    with HostOps() as ops:
+        prof.enable()
+        for _ in range(steps):
+            env.step(act)
+        prof.disable()
+    _sync(env)
+    s = io.StringIO()
+    pstats.Stats(prof, stream=s).sort_stats("tottime").print_stats(12)
+    return {"per_step": {k: v / steps for k, v in sorted(ops.counts.items())},
+            "cprofile_top": s.getvalue()}
+
+
 def run(n, args, patients):
     from endonav.devicesim.env import NavConfig, NavVecEnv
 
     t0 = time.perf_counter()
-    env = NavVecEnv(patients, n, "eval", 0, device=args.device,
+    env = NavVecEnv(patients, n, args.split, 0, device=args.device,
                     config=NavConfig(devices=args.devices))
     build_s = time.perf_counter() - t0
-    dev = wp.get_device(args.device)
     act = torch.tensor([0.5, 0.25, 0.4, 0.0], device=env.torch_device).repeat(n, 1)
     env.reset(seed=0)
-    env.step(act)
-    wp.synchronize_device(dev)
-    # raw physics on the same state
-    t0 = time.perf_counter()
-    for _ in range(args.steps):
-        if env._graph is not None:
-            wp.capture_launch(env._graph)
-        else:
-            env.solver.step(env.state, env.state, env.control)
-    wp.synchronize_device(dev)
-    physics = n * args.steps / (time.perf_counter() - t0)
-    faulty_physics = float(env._fault.float().mean())
-    env.reset(seed=0)
-    wp.synchronize_device(dev)
-    resets = 0
-    t0 = time.perf_counter()
-    for _ in range(args.steps):
-        _, _, te, tr, _ = env.step(act)
-        resets += int((te | tr).sum())
-    if dev.is_cuda:
-        torch.cuda.synchronize()
-    wp.synchronize_device(dev)
-    full = n * args.steps / (time.perf_counter() - t0)
-    row = {"envs": n, "steps": args.steps, "build_s": round(build_s, 2),
-           "physics_steps_per_s": physics, "env_steps_per_s": full, "ratio": full / physics,
-           "resets_per_step": resets / args.steps, "faulty_after_physics": faulty_physics}
-    print(f"{n:6d} envs  physics {physics:10.1f}/s  env {full:10.1f}/s  ratio {full / physics:.3f}"
-          f"  resets/step {resets / args.steps:.1f}", flush=True)
+    env.step(act)  # compile / capture outside the timings
+    _physics_step(env)
+    _sync(env)
+    reps = []
+    for r in range(args.repeats):
+        env.reset(seed=r)
+        _sync(env)
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            _physics_step(env)
+        _sync(env)
+        physics = n * args.steps / (time.perf_counter() - t0)
+        fault_fraction = float(env._fault.float().mean())
+        env.reset(seed=r)
+        _sync(env)
+        resets = torch.zeros((), dtype=torch.int64, device=env.torch_device)
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            _, _, te, tr, _ = env.step(act)
+            resets += (te | tr).sum()
+        _sync(env)
+        full = n * args.steps / (time.perf_counter() - t0)
+        reps.append({"physics_steps_per_s": physics, "env_steps_per_s": full,
+                     "ratio": full / physics, "fault_fraction": fault_fraction,
+                     "resets_per_step": int(resets) / args.steps})
+    med = {k: statistics.median(rp[k] for rp in reps) for k in reps[0]}
+    row = {"envs": n, "steps": args.steps, "repeats": args.repeats,
+           "build_s": round(build_s, 2), **med, "runs": reps}
+    if args.profile:
+        row["profile"] = profile_step(env, act)
+    print(f"{n:6d} envs  physics {med['physics_steps_per_s']:10.1f}/s  env "
+          f"{med['env_steps_per_s']:10.1f}/s  ratio {med['ratio']:.3f}  faulted "
+          f"{med['fault_fraction']:.3f}  resets/step {med['resets_per_step']:.2f}", flush=True)
+    del env
     return row
+
+
+def table(result: dict) -> str:
+    lines = [f"card: {result['card']}, device {result['device']}, {result['date']}, warp "
+             f"{result['warp']}, torch {result['torch']}, {result['devices']}, split "
+             f"{result['split']}, {result['steps']} steps x {result['repeats']} repeats "
+             "(medians)", "",
+             "| envs | physics env-steps/s | env env-steps/s | env / physics | faulted after "
+             "physics run | resets / env step |", "|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['envs']} | {r['physics_steps_per_s']:,.0f} | "
+                     f"{r['env_steps_per_s']:,.0f} | {r['ratio']:.2f} | "
+                     f"{r['fault_fraction']:.3f} | {r['resets_per_step']:.2f} |")
+    return "\n".join(lines)
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--envs", type=int, nargs="+", default=[64, 1024, 4096])
+    ap.add_argument("--envs", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--devices", choices=["wire", "wire+catheter"], default="wire")
+    ap.add_argument("--split", choices=["train", "eval", "test"], default="train")
     ap.add_argument("--patients", type=int, default=2)
+    ap.add_argument("--variants", type=int, default=4, help="augmentation copies (train)")
     ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--profile", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
     wp.init()
     from endonav.devicesim.env import synthetic_patients
 
-    patients = synthetic_patients(range(args.patients))
-    rows = [run(n, args, patients) for n in args.envs]
+    patients = synthetic_patients(range(args.patients),
+                                  variants=args.variants if args.split == "train" else 0)
+    rows = []
+    for n in args.envs:
+        try:
+            rows.append(run(n, args, patients))
+        except (RuntimeError, MemoryError) as exc:  # e.g. CUDA out of memory at 16384
+            print(f"{n:6d} envs  failed: {exc}", flush=True)
+            rows.append({"envs": n, "error": str(exc)})
+            break
     result = {"device": args.device, "card": card_name(), "devices": args.devices,
-              "warp": wp.config.version, "torch": torch.__version__,
-              "date": time.strftime("%Y-%m-%d"), "rows": rows}
+              "split": args.split, "patients": args.patients, "steps": args.steps,
+              "repeats": args.repeats, "warp": wp.config.version, "torch": torch.__version__,
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": rows}
+    ok = dict(result, rows=[r for r in rows if "error" not in r])
+    print(table(ok))
+    for r in ok["rows"]:
+        if "profile" in r:
+            print(f"\nhost operations per env step at {r['envs']} envs:",
+                  json.dumps(r["profile"]["per_step"]))
+            print(r["profile"]["cprofile_top"])
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)
-    print(json.dumps(result, indent=1))
 
 
 if __name__ == "__main__":

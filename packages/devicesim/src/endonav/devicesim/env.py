@@ -74,6 +74,7 @@ from endonav.devicesim.tasks import (
     NavPatient,
     TargetSet,
     build_target_set,
+    episode_bits,
 )
 
 # paper, "Testbed": action bounds
@@ -221,6 +222,330 @@ def rod_along_path(path: np.ndarray, spec: DeviceSpec, inserted: float,
 
 
 # ---------------------------------------------------------------------------------------------
+# the same placement on the device: one thread per (environment, device) lays the rod along
+# its environment's path polyline (a table built once), so a reset needs no host round trip.
+# float64 inside, as the NumPy reference above.
+
+_F64 = wp.float64
+
+
+@wp.func
+def _phi(a: wp.float64, b: wp.float64, hs: wp.float64, ramp: wp.float64, u: wp.float64):
+    if b <= _F64(1.0e-9):
+        return u / a
+    bs = wp.max(b, _F64(1.0e-12))
+    part = wp.log(_F64(1.0) + bs * wp.min(u, ramp) / a) / bs
+    if u <= ramp:
+        return part
+    return part + (u - ramp) / hs
+
+
+@wp.func
+def _phi_inv(a: wp.float64, b: wp.float64, hs: wp.float64, ramp: wp.float64, p: wp.float64):
+    if b <= _F64(1.0e-9):
+        return p * a
+    bs = wp.max(b, _F64(1.0e-12))
+    p_ramp = wp.log(_F64(1.0) + bs * ramp / a) / bs
+    if p <= p_ramp:
+        return a * (wp.exp(bs * p) - _F64(1.0)) / bs
+    return ramp + (p - p_ramp) * hs
+
+
+@wp.func
+def _qmul(a: wp.vec4d, b: wp.vec4d):
+    return wp.vec4d(a[3] * b[0] + a[0] * b[3] + a[1] * b[2] - a[2] * b[1],
+                    a[3] * b[1] - a[0] * b[2] + a[1] * b[3] + a[2] * b[0],
+                    a[3] * b[2] + a[0] * b[1] - a[1] * b[0] + a[2] * b[3],
+                    a[3] * b[3] - a[0] * b[0] - a[1] * b[1] - a[2] * b[2])
+
+
+@wp.func
+def _qbetween(a: wp.vec3d, b: wp.vec3d):
+    c = wp.dot(a, b)
+    if c < _F64(-1.0) + _F64(1.0e-9):  # opposite: a half turn about a perpendicular axis
+        perp = wp.cross(a, wp.vec3d(_F64(1.0), _F64(0.0), _F64(0.0)))
+        if wp.length(perp) < _F64(1.0e-6):
+            perp = wp.cross(a, wp.vec3d(_F64(0.0), _F64(1.0), _F64(0.0)))
+        perp = wp.normalize(perp)
+        return wp.vec4d(perp[0], perp[1], perp[2], _F64(0.0))
+    ax = wp.cross(a, b)
+    s = wp.sqrt(wp.max(_F64(2.0) * (_F64(1.0) + c), _F64(1.0e-18)))
+    return wp.vec4d(ax[0] / s, ax[1] / s, ax[2] / s, _F64(0.5) * s)
+
+
+@wp.func
+def _along(first: int, count: int, arc: wp.array(dtype=wp.float64),
+           pts: wp.array(dtype=wp.vec3d), s: wp.float64):
+    """The point at arc length ``s`` along polyline ``first .. first + count - 1``."""
+    lo = int(first)
+    hi = int(first + count - 1)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if arc[mid] <= s:
+            lo = mid
+        else:
+            hi = mid
+    span = arc[lo + 1] - arc[lo]
+    t = _F64(0.0)
+    if span > _F64(1.0e-12):
+        t = wp.clamp((s - arc[lo]) / span, _F64(0.0), _F64(1.0))
+    return pts[lo] + t * (pts[lo + 1] - pts[lo])
+
+
+@wp.kernel
+def lay_rods_kernel(
+    mask: wp.array(dtype=wp.int32),  # [env]: 1 = lay this environment's rods
+    env_path: wp.array(dtype=wp.int32),  # [env] polyline index
+    env_arc: wp.array(dtype=wp.float64),  # [env] arc of the start point along it (mm)
+    path_first: wp.array(dtype=wp.int32),
+    path_count: wp.array(dtype=wp.int32),
+    path_arc: wp.array(dtype=wp.float64),
+    path_pts: wp.array(dtype=wp.vec3d),
+    frames: wp.array(dtype=wp.quat),  # [env] insertion frames
+    dev_int: wp.array2d(dtype=wp.int32),  # [device]: n_vertices, vertex offset, segment offset
+    dev_f: wp.array2d(dtype=wp.float64),  # [device]: h_tip, h_shaft, ramp, min, max, behind
+    n_dev: int,
+    vpe: int,
+    spe: int,
+    positions: wp.array(dtype=wp.vec3),
+    velocities: wp.array(dtype=wp.vec3),
+    orientations: wp.array(dtype=wp.quat),
+    angular_velocities: wp.array(dtype=wp.vec3),
+    material_coords: wp.array(dtype=float),
+    inserted_length: wp.array(dtype=float),
+    rotation: wp.array(dtype=float),
+    fault: wp.array(dtype=wp.int32),
+):
+    tid = wp.tid()
+    e = tid // n_dev
+    d = tid - e * n_dev
+    if mask[e] == 0:
+        return
+    n = dev_int[d, 0]
+    vb = e * vpe + dev_int[d, 1]
+    sb = e * spe + dev_int[d, 2]
+    a = dev_f[d, 0]
+    hs = dev_f[d, 1]
+    ramp = dev_f[d, 2]
+    length = env_arc[e]
+    ell = wp.clamp(length - dev_f[d, 5], dev_f[d, 3], dev_f[d, 4])
+    segs = _F64(float(n - 1))
+    # material_coordinates: lower h_shaft until the n vertices fit a short insertion
+    total = _phi(a, (hs - a) / ramp, hs, ramp, ell)
+    lo = _F64(a)
+    hi = _F64(hs)
+    for _it in range(40):
+        mid = _F64(0.5) * (lo + hi)
+        if _phi(a, (mid - a) / ramp, mid, ramp, ell) > segs:
+            lo = mid
+        else:
+            hi = mid
+    h2 = _F64(hs)
+    if total < segs:
+        h2 = _F64(0.5) * (lo + hi)
+    sc = _phi(a, (h2 - a) / ramp, h2, ramp, ell) / segs
+    uniform = ell <= segs * a
+    p = env_path[e]
+    first = path_first[p]
+    count = path_count[p]
+    fq = frames[e]
+    qk = wp.vec4d(_F64(fq[0]), _F64(fq[1]), _F64(fq[2]), _F64(fq[3]))
+    # prev = the clamp frame's e3
+    conj = wp.vec4d(-qk[0], -qk[1], -qk[2], qk[3])
+    e3 = _qmul(_qmul(qk, wp.vec4d(_F64(0.0), _F64(0.0), _F64(1.0), _F64(0.0))), conj)
+    prev = wp.vec3d(e3[0], e3[1], e3[2])
+    x_next = wp.vec3d()
+    for jj in range(n):
+        j = n - 1 - jj  # from the clamp towards the tip
+        u = _F64(ell)
+        if j < n - 1:
+            if uniform:
+                u = ell * (_F64(float(j)) / segs)
+            else:
+                u = wp.min(_phi_inv(a * sc, (h2 - a) * sc / ramp, h2 * sc, ramp,
+                                    _F64(float(j))), ell)
+        x = _along(first, count, path_arc, path_pts, wp.clamp(ell - u, _F64(0.0), length))
+        positions[vb + j] = wp.vec3(float(x[0]), float(x[1]), float(x[2]))
+        velocities[vb + j] = wp.vec3(0.0, 0.0, 0.0)
+        material_coords[vb + j] = float(u)
+        if j < n - 1:
+            dv = wp.vec3d(x - x_next)
+            ln = wp.length(dv)
+            if ln < _F64(1.0e-9):
+                dv = prev
+            else:
+                dv = dv / wp.max(ln, _F64(1.0e-12))
+            qk = _qmul(_qbetween(prev, dv), qk)
+            qk = qk / wp.length(qk)
+            orientations[sb + j] = wp.quat(float(qk[0]), float(qk[1]), float(qk[2]),
+                                           float(qk[3]))
+            angular_velocities[sb + j] = wp.vec3(0.0, 0.0, 0.0)
+            prev = dv
+        x_next = x
+    inserted_length[e * n_dev + d] = float(ell)
+    rotation[e * n_dev + d] = 0.0
+    if d == 0:
+        fault[e] = 0
+
+
+
+
+def _on_tree(tree, other_tree, branch: str, s: np.ndarray) -> np.ndarray:
+    """:meth:`Location.on` for many arc lengths of one branch at once."""
+    a = tree.branch(branch).arc_length
+    b = other_tree.branch(branch).arc_length
+    i = np.clip(np.searchsorted(a, s, side="right") - 1, 0, len(a) - 2)
+    t = (s - a[i]) / np.maximum(a[i + 1] - a[i], 1e-12)
+    return b[i] + t * (b[i + 1] - b[i])
+
+
+class EpisodeTables:
+    """Everything an episode start needs, per (configuration, variant) and (configuration,
+    target, variant), as device tensors built once, so that starting episodes is gathers on
+    the device (:meth:`NavVecEnv._begin`).
+
+    - **paths**: per (vasculature g, start branch) the centerline polyline from the insertion
+      point to the branch's end (``CenterlineGraph.path_points``), flat float64, with its
+      cumulative arc; a start at arc ``s`` of that branch (stretched tree) lies ``A0 + s``
+      along it, and the rods are laid on its prefix (:func:`lay_rods_kernel`);
+    - **start knots**: per (configuration, variant) the map from the start draw ``u`` in [0, 1)
+      (a fraction of the start region's arc length on the unstretched tree, as
+      :func:`tasks.locate_in_region`) to (path, arc along it). It is piecewise linear with
+      breaks at the region's interval ends and the branch's sample points (``Location.on``
+      maps each centerline segment affinely), so knots there make the table exact;
+    - **targets**: per (configuration, target, variant) the target branch (global), arc, node
+      distance row ``T``, point, radius and its image position; **entry** intervals per
+      (configuration, variant); per configuration its task id, patient and counts.
+    """
+
+    def __init__(self, env: NavVecEnv) -> None:
+        dev = env.torch_device
+        sampler, tables = env.sampler, env.tables
+        cfgs = sampler.configurations
+        self.n_var = np.array([len(env.patients[c["patient"]].variants) if sampler.augment
+                               else 1 for c in cfgs], np.int64)
+        self.n_targets = np.array([len(t) for t in sampler.target_lists], np.int64)
+        self.start_base = np.concatenate([[0], np.cumsum(self.n_var)[:-1]]).astype(np.int64)
+        self.target_base = np.concatenate(
+            [[0], np.cumsum(self.n_var * self.n_targets)[:-1]]).astype(np.int64)
+        self._paths: dict[tuple[int, str], tuple[int, float]] = {}
+        pts, arcs = [], []
+        knots = []  # per start row: (u, arc, path)
+        n_rows = int(self.n_var.sum())
+        entry = np.full((n_rows, MAX_ENTRY_INTERVALS, 3), -1.0, np.float32)
+        n_t = int((self.n_var * self.n_targets).sum())
+        t_branch = np.zeros(n_t, np.int32)
+        t_s = np.zeros(n_t, np.float32)
+        t_T = np.zeros((n_t, tables.max_nodes), np.float32)
+        t_point = np.zeros((n_t, 3), np.float32)
+        t_radius = np.zeros(n_t, np.float32)
+        t_graph = np.zeros(n_t, np.int64)
+        self.graph_of = np.zeros(n_rows, np.int64)
+        self.env = env
+        for ci, c in enumerate(cfgs):
+            pat = env.patients[c["patient"]]
+            region = pat.regions[c["task"]]
+            lengths = np.array([iv.length for iv in region.start], np.float64)
+            total = float(lengths.sum())
+            edges = np.concatenate([[0.0], np.cumsum(lengths)])
+            for v in range(int(self.n_var[ci])):
+                row = int(self.start_base[ci]) + v
+                g = env._vasc_offset[c["patient"]] + v
+                tree, graph = env.trees[g], env.graphs[g]
+                self.graph_of[row] = g
+                ku, kl, kp = [], [], []
+                for j, iv in enumerate(region.start):
+                    arc = pat.tree.branch(iv.branch).arc_length
+                    s = np.concatenate([[iv.s0], arc[(arc > iv.s0) & (arc < iv.s1)], [iv.s1]])
+                    pid, a0 = self._path(g, iv.branch, pts, arcs)
+                    ku.append((edges[j] + s - iv.s0) / total)
+                    kl.append(a0 + _on_tree(pat.tree, tree, iv.branch, s))
+                    kp.append(np.full(len(s), pid))
+                knots.append((np.concatenate(ku), np.concatenate(kl), np.concatenate(kp)))
+                for j, iv in enumerate(region.entry[:MAX_ENTRY_INTERVALS]):
+                    s0 = Location(iv.branch, iv.s0).on(pat.tree, tree).s
+                    s1 = Location(iv.branch, iv.s1).on(pat.tree, tree).s
+                    entry[row, j] = (tables.branch_offset[g] + graph.branch_index(iv.branch),
+                                     s0, s1)
+                for ti, loc in enumerate(sampler.target_lists[ci]):
+                    r = int(self.target_base[ci]) + ti * int(self.n_var[ci]) + v
+                    target = loc.on(pat.tree, tree)
+                    bi = graph.branch_index(target.branch)
+                    t_branch[r] = tables.branch_offset[g] + bi
+                    t_s[r] = target.s
+                    t_T[r] = tables.target_row(g, bi, target.s)
+                    t_point[r] = target.point(tree)
+                    t_radius[r] = target.radius(tree)
+                    t_graph[r] = g
+        k_max = max(len(k[0]) for k in knots)
+        knot_u = np.full((n_rows, k_max), np.inf)
+        knot_arc = np.zeros((n_rows, k_max))
+        knot_path = np.zeros((n_rows, k_max), np.int64)
+        knot_n = np.zeros(n_rows, np.int64)
+        for r, (u, a, pid) in enumerate(knots):
+            knot_u[r, :len(u)], knot_arc[r, :len(u)], knot_path[r, :len(u)] = u, a, pid
+            knot_u[r, len(u):] = np.inf
+            knot_n[r] = len(u)
+
+        def T(x, dtype=None):
+            return torch.as_tensor(np.ascontiguousarray(x), device=dev, dtype=dtype)
+
+        counts = [len(x) for x in pts]
+        self.path_first = T(np.concatenate([[0], np.cumsum(counts)[:-1]]), torch.int32)
+        self.path_count = T(counts, torch.int32)
+        self.path_pts = T(np.concatenate(pts), torch.float64)
+        self.path_arc = T(np.concatenate(arcs), torch.float64)
+        self.knot_u, self.knot_arc = T(knot_u), T(knot_arc)
+        self.knot_path, self.knot_n = T(knot_path), T(knot_n)
+        self.entry = T(entry)
+        self.has_entry = T([len(env.patients[c["patient"]].regions[c["task"]].entry) > 0
+                            for c in cfgs])
+        self.t_branch, self.t_s, self.t_T = T(t_branch), T(t_s), T(t_T)
+        self.t_point, self.t_radius = T(t_point), T(t_radius)
+        self.t_goal = env.fluoro(self.t_point.unsqueeze(1), T(t_graph))
+        self.c_task = T([c["task_id"] for c in cfgs], torch.int64)
+        self.c_patient = T([c["patient"] for c in cfgs], torch.int64)
+        self.c_vasc = T([env._vasc_offset[c["patient"]] for c in cfgs], torch.int64)
+        self.c_n_var = T(self.n_var)
+        self.c_n_targets = T(self.n_targets)
+        self.c_start_base = T(self.start_base)
+        self.c_target_base = T(self.target_base)
+        self.g_point = T(np.array([t.insertion_point for t in env.trees]), torch.float32)
+        self.g_frame = T(np.array([frame_for_direction(t.insertion_direction)
+                                   for t in env.trees]), torch.float32)
+        self.n_configurations = len(cfgs)
+
+    def _path(self, g: int, branch: str, pts: list, arcs: list) -> tuple[int, float]:
+        key = (g, branch)
+        if key not in self._paths:
+            env = self.env
+            graph = env.graphs[g]
+            bi = graph.branch_index(branch)
+            path = graph.path_points(bi, float(graph.branch_length[bi]))
+            ip = np.asarray(env.trees[g].insertion_point, np.float64)
+            if np.linalg.norm(path[0] - ip) > 1e-6:
+                path = np.vstack([ip, path])
+            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0),
+                                                                  axis=1))])
+            pts.append(path)
+            arcs.append(arc)
+            self._paths[key] = (len(pts) - 1, float(arc[-1] - graph.branch_length[bi]))
+        return self._paths[key]
+
+    def start_of(self, ep: Episode) -> tuple[int, float]:
+        """(path index, arc along it) of a given episode's start (host; queued episodes)."""
+        env = self.env
+        pat = env.patients[ep.patient]
+        g = env._vasc_offset[ep.patient] + (ep.variant if env.sampler.augment else 0)
+        if (g, ep.start.branch) not in self._paths:
+            starts = sorted({b for (gg, b) in self._paths if gg == g})
+            raise ValueError(f"NavVecEnv: episode start on branch {ep.start.branch!r} is not in "
+                             f"a start region of patient {pat.id!r} (start branches {starts})")
+        pid, a0 = self._paths[(g, ep.start.branch)]
+        return pid, a0 + ep.start.on(pat.tree, env.trees[g]).s
+
+
+# ---------------------------------------------------------------------------------------------
 
 
 class NavVecEnv(gym.vector.VectorEnv):
@@ -258,10 +583,9 @@ class NavVecEnv(gym.vector.VectorEnv):
                                                          self.num_envs)
         self._build_physics()
         self._allocate()
-        self._queue: list[Episode] = []
-        self._env_seed = np.full(self.num_envs, int(seed), dtype=np.int64)
-        self._counter = np.zeros(self.num_envs, dtype=np.int64)
-        self.episodes: list[Episode | None] = [None] * self.num_envs
+        self._plan: list[Episode] = []
+        self._next_plan = 0
+        self._env_seed.fill_(int(seed))
         self._needs_reset = True
 
     # -------------------------------------------------------------------- construction
@@ -346,6 +670,32 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._wp_T = wpa(self._target_T)
         self._wp_out = [wpa(t) for t in (self._loc_branch, self._loc_s, self._loc_r,
                                          self._pathlength)]
+        # episodes on the device: seeds, counters, the queued plan's index, and the start table
+        self._env_ids = torch.arange(e, dtype=torch.int64, device=dev)
+        self._env_seed = zeros(e, dtype=torch.int64)
+        self._counter = zeros(e, dtype=torch.int64)
+        self._started = zeros(e, dtype=torch.bool)
+        self.plan_index = torch.full((e,), -1, dtype=torch.int64, device=dev)
+        self.ep_tables = EpisodeTables(self)
+        self._lay_mask = zeros(e, dtype=torch.int32)
+        self._lay_path = zeros(e, dtype=torch.int32)
+        self._lay_arc = zeros(e, dtype=torch.float64)
+        tb, m = self.ep_tables, self.model
+        dev_int = torch.tensor([[s.n_vertices, m.vertex_offsets[d], m.segment_offsets[d]]
+                                for d, s in enumerate(self.specs)], dtype=torch.int32, device=dev)
+        dev_f = torch.tensor([[s.h_tip, s.h_shaft, s.ramp_length, s.min_inserted_length,
+                               s.length, self.config.catheter_behind_mm if d > 0 else 0.0]
+                              for d, s in enumerate(self.specs)], dtype=torch.float64,
+                             device=dev)
+        self._lay_keep = (dev_int, dev_f)
+        st = self.state
+        self._lay_inputs = [
+            wpa(self._lay_mask), wpa(self._lay_path), wpa(self._lay_arc),
+            wpa(tb.path_first), wpa(tb.path_count), wpa(tb.path_arc),
+            wpa(tb.path_pts, dtype=wp.vec3d), m.env_insertion_frame, wpa(dev_int), wpa(dev_f),
+            len(self.specs), m.vertices_per_env, m.segments_per_env, st.positions,
+            st.velocities, st.orientations, st.angular_velocities, st.material_coords,
+            st.inserted_length, st.rotation, st.fault]
 
     # -------------------------------------------------------------------- helpers
     def _torch_stream(self):
@@ -386,119 +736,128 @@ class NavVecEnv(gym.vector.VectorEnv):
         }
 
     # -------------------------------------------------------------------- episodes
-    def _begin(self, envs: np.ndarray) -> None:
-        """Start the next episode of sub-environments ``envs`` (host-side preparation, then one
-        indexed write per tensor)."""
-        envs = np.asarray(envs, dtype=np.int64).reshape(-1)
-        if len(envs) == 0:
-            return
-        k = len(envs)
-        nd = len(self.specs)
-        offs = self.model.vertex_offsets
-        soffs = self.model.segment_offsets
-        nvpe, nspe = self.model.vertices_per_env, self.model.segments_per_env
-        pos = np.zeros((k, nvpe, 3), np.float32)
-        mat = np.zeros((k, nvpe), np.float32)
-        quat = np.zeros((k, nspe, 4), np.float32)
-        ins = np.zeros((k, nd), np.float32)
-        vasc = np.zeros(k, np.int32)
-        ipt = np.zeros((k, 3), np.float32)
-        ifr = np.zeros((k, 4), np.float32)
-        tb = np.zeros(k, np.int32)
-        ts = np.zeros(k, np.float32)
-        tT = np.zeros((k, self.tables.max_nodes), np.float32)
-        tpt = np.zeros((k, 3), np.float32)
-        trad = np.zeros(k, np.float32)
-        entry = np.full((k, MAX_ENTRY_INTERVALS, 3), -1.0, np.float32)
-        has_entry = np.zeros(k, bool)
-        meta = np.zeros((k, 4), np.int64)
-        paths = []
-        for i, e in enumerate(envs):
-            ep = self._queue.pop(0) if self._queue else self.sampler.episode(
-                int(e), int(self._counter[e]))
-            if ep.env >= 0:
-                self._counter[e] += 1
-            self.episodes[e] = ep
-            pat = self.patients[ep.patient]
-            variant = ep.variant if self.sampler.augment else 0
-            g = self._vasc_offset[ep.patient] + variant
-            tree = self.trees[g]
-            graph = self.graphs[g]
-            start = ep.start.on(pat.tree, tree)
-            target = ep.target.on(pat.tree, tree)
-            path = graph.path_points(graph.branch_index(start.branch), start.s)
-            ip = np.asarray(tree.insertion_point, np.float64)
-            if np.linalg.norm(path[0] - ip) > 1e-6:
-                path = np.vstack([ip, path])
-            frame = frame_for_direction(tree.insertion_direction)
-            length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
-            paths.append(path)
-            for d, spec in enumerate(self.specs):
-                ell = length - (self.config.catheter_behind_mm if d > 0 else 0.0)
-                ins[i, d] = float(np.clip(ell, spec.min_inserted_length, spec.length))
-            vasc[i] = g
-            ipt[i] = ip
-            ifr[i] = frame
-            bi = graph.branch_index(target.branch)
-            tb[i] = self.tables.branch_offset[g] + bi
-            ts[i] = target.s
-            tT[i] = self.tables.target_row(g, bi, target.s)
-            tpt[i] = target.point(tree)
-            trad[i] = target.radius(tree)
-            region = pat.regions[ep.task]
-            for j, iv in enumerate(region.entry[:MAX_ENTRY_INTERVALS]):
-                s0 = Location(iv.branch, iv.s0).on(pat.tree, tree).s  # stretched with the tree
-                s1 = Location(iv.branch, iv.s1).on(pat.tree, tree).s
-                entry[i, j] = (self.tables.branch_offset[g] + graph.branch_index(iv.branch),
-                               s0, s1)
-                has_entry[i] = True
-            meta[i] = (ep.task_id, ep.config_index, ep.patient, ep.target_index)
-        for d, spec in enumerate(self.specs):  # all rods of one device at once
-            x, u, q = rods_along_paths(paths, spec, ins[:, d], ifr)
-            n = spec.n_vertices
-            pos[:, offs[d]:offs[d] + n] = x
-            mat[:, offs[d]:offs[d] + n] = u
-            quat[:, soffs[d]:soffs[d] + n - 1] = q
-        dev = self.torch_device
-        idx = torch.as_tensor(envs, device=dev)
+    @property
+    def episodes(self) -> list[Episode | None]:
+        """Every sub-environment's current episode as an :class:`Episode` (None before the
+        first reset). For inspection: it copies the episode counters to the host (a sync) and
+        rebuilds drawn episodes with :meth:`EpisodeSampler.episode`, so do not call it per
+        step on a big batch; ``plan_index`` and the ``info`` tensors are the device-side view."""
+        counter = self._counter.cpu().numpy()
+        plan = self.plan_index.cpu().numpy()
+        seeds = self._env_seed.cpu().numpy()
+        started = self._started.cpu().numpy()
+        out: list[Episode | None] = []
+        for e in range(self.num_envs):
+            if not started[e]:
+                out.append(None)
+            elif plan[e] >= 0:
+                out.append(self._plan[int(plan[e])])
+            else:
+                out.append(self.sampler.episode(e, int(counter[e]) - 1, int(seeds[e])))
+        return out
 
-        def put(dst, values):
-            dst[idx] = torch.as_tensor(values, device=dev).to(dst.dtype)
+    def _where(self, dst: torch.Tensor, mask: torch.Tensor, value) -> None:
+        """``dst[mask] = value[mask]`` in place without a host sync (a boolean index would
+        count the mask on the host)."""
+        m = mask.view(-1, *([1] * (dst.dim() - 1)))
+        if not torch.is_tensor(value):
+            value = torch.tensor(value, dtype=dst.dtype, device=dst.device)
+        dst.copy_(torch.where(m, value.to(dst.dtype), dst))
 
-        put(self._pos, pos)
-        put(self._mat, mat)
-        put(self._quat, quat)
-        put(self._ins, ins)
-        self._vel[idx] = 0.0
-        self._omega[idx] = 0.0
-        self._rot[idx] = 0.0
-        self._fault[idx] = 0
-        put(self._env_vasc, vasc)
-        put(self._ins_point, ipt)
-        put(self._ins_frame, ifr)
-        put(self._target_branch, tb)
-        put(self._target_s, ts)
-        put(self._target_T, tT)
-        put(self._target_point, tpt)
-        put(self._target_radius, trad)
-        put(self._entry, entry)
-        put(self._has_entry, has_entry)
-        put(self._task_id, meta[:, 0])
-        put(self._config_index, meta[:, 1])
-        put(self._patient, meta[:, 2])
-        put(self._target_index, meta[:, 3])
-        self._steps[idx] = 0
-        self._success[idx] = False
-        self._entered[idx] = False
-        self._a_prev[idx] = 0.0
-        g = self._env_vasc.long()
-        self._goal[idx] = self.fluoro(self._target_point.unsqueeze(1), g)[idx]
+    def _begin(self, mask: torch.Tensor) -> None:
+        """Start the next episode of the sub-environments in ``mask`` (bool [E], on the
+        device): queued episodes first (host: only while a plan is queued), the others drawn
+        on the device from ``(seed, env, counter)`` (:func:`tasks.episode_bits`, the same
+        draws as ``sampler.episode``), then one pass of gathers from :class:`EpisodeTables`,
+        masked writes and :func:`lay_rods_kernel`. No host round trip without a queue."""
+        tb = self.ep_tables
+        e = self._env_ids
+        k = self._counter
+        seed = self._env_seed
+        ci = (e + k * self.num_envs) % tb.n_configurations
+        u = episode_bits(seed, e, k, 0).to(torch.float64) / 2.0**32
+        ti = (episode_bits(seed, e, k, 1) * tb.c_n_targets[ci]) >> 32
+        nv = tb.c_n_var[ci]
+        if self.sampler.augment:
+            v = torch.where(nv > 1, 1 + ((episode_bits(seed, e, k, 2) * (nv - 1)) >> 32), 0)
+        else:
+            v = torch.zeros_like(ci)
+        srow = tb.c_start_base[ci] + v
+        ku = tb.knot_u[srow]
+        j = (torch.searchsorted(ku, u.unsqueeze(1), right=True) - 1).clamp_min(0)
+        j = torch.minimum(j, (tb.knot_n[srow] - 2).unsqueeze(1))
+        u0, u1 = ku.gather(1, j), ku.gather(1, j + 1)
+        ka = tb.knot_arc[srow]
+        a0, a1 = ka.gather(1, j), ka.gather(1, j + 1)
+        t = torch.where(u1 > u0, (u.unsqueeze(1) - u0) / (u1 - u0), 0.0).clamp(0.0, 1.0)
+        arc = (a0 + t * (a1 - a0)).squeeze(1)
+        pid = tb.knot_path[srow].gather(1, j).squeeze(1)
+        drawn = mask
+        plan_idx = torch.full_like(ci, -1)
+        if self._next_plan < len(self._plan):  # an evaluation plan: host, in env order
+            envs = np.flatnonzero(mask.cpu().numpy())[:len(self._plan) - self._next_plan]
+            if len(envs):
+                rows = []
+                for i, env_i in enumerate(envs):
+                    j_plan = self._next_plan + i
+                    ep = self._plan[j_plan]
+                    c = self.sampler.configurations[ep.config_index]
+                    var = ep.variant if self.sampler.augment else 0
+                    if (ep.target != self.sampler.target_lists[ep.config_index][ep.target_index]
+                            or not 0 <= var < tb.n_var[ep.config_index]
+                            or ep.patient != c["patient"]):
+                        raise ValueError(f"NavVecEnv: queued episode {j_plan} ({ep}) does not "
+                                         "match the sampler's configurations and targets")
+                    p, a = tb.start_of(ep)
+                    rows.append((env_i, ep.config_index, ep.target_index, var, p, a, j_plan))
+                self._next_plan += len(envs)
+                h = np.array(rows, dtype=np.float64)
+                idx = torch.as_tensor(h[:, 0].astype(np.int64), device=self.torch_device)
 
-    def _first_observation(self, envs: torch.Tensor, p_t: torch.Tensor) -> None:
+                def put(x, col):
+                    x = x.clone()
+                    x[idx] = torch.as_tensor(h[:, col], device=x.device).to(x.dtype)
+                    return x
+
+                ci, ti, v, pid, arc, plan_idx = (put(ci, 1), put(ti, 2), put(v, 3),
+                                                 put(pid, 4), put(arc, 5), put(plan_idx, 6))
+                srow = tb.c_start_base[ci] + v
+                drawn = mask & (plan_idx < 0)
+        trow = tb.c_target_base[ci] + ti * tb.c_n_var[ci] + v
+        g = tb.c_vasc[ci] + v
+        self._where(self._env_vasc, mask, g)
+        self._where(self._ins_point, mask, tb.g_point[g])
+        self._where(self._ins_frame, mask, tb.g_frame[g])
+        self._where(self._target_branch, mask, tb.t_branch[trow])
+        self._where(self._target_s, mask, tb.t_s[trow])
+        self._where(self._target_T, mask, tb.t_T[trow])
+        self._where(self._target_point, mask, tb.t_point[trow])
+        self._where(self._target_radius, mask, tb.t_radius[trow])
+        self._where(self._goal, mask, tb.t_goal[trow])
+        self._where(self._entry, mask, tb.entry[srow])
+        self._where(self._has_entry, mask, tb.has_entry[ci])
+        self._where(self._task_id, mask, tb.c_task[ci])
+        self._where(self._config_index, mask, ci)
+        self._where(self._patient, mask, tb.c_patient[ci])
+        self._where(self._target_index, mask, ti)
+        self._where(self.plan_index, mask, plan_idx)
+        self._where(self._steps, mask, 0)
+        self._where(self._success, mask, False)
+        self._where(self._entered, mask, False)
+        self._where(self._a_prev, mask, 0.0)
+        self._started |= mask
+        self._counter += drawn.to(torch.int64)
+        self._lay_mask.copy_(mask)
+        self._lay_path.copy_(pid)
+        self._lay_arc.copy_(arc)
+        wp.launch(lay_rods_kernel, dim=self.num_envs * len(self.specs), device=self.device,
+                  stream=self._stream, inputs=self._lay_inputs)
+
+    def _first_observation(self, mask: torch.Tensor, p_t: torch.Tensor) -> None:
         """After _begin + _measure: d_0 and p_{t-1} of the new episodes."""
-        self._d0[envs] = self._pathlength[envs]
-        self._d_prev[envs] = self._pathlength[envs]
-        self._p_prev[envs] = p_t[envs]
+        self._where(self._d0, mask, self._pathlength)
+        self._where(self._d_prev, mask, self._pathlength)
+        self._where(self._p_prev, mask, p_t)
 
     # -------------------------------------------------------------------- gymnasium API
     def reset(self, *, seed: int | Sequence[int] | None = None,
@@ -508,46 +867,43 @@ class NavVecEnv(gym.vector.VectorEnv):
         ``seed`` (int, or one per sub-environment) restarts the episode counters, so the same
         seed gives the same episodes. ``options["episodes"]``: a list of :class:`Episode`
         (e.g. ``sampler.schedule(n)``) taken in order by the sub-environments as they reset,
-        before any drawn episode.
+        before any drawn episode; ``plan_index[e]`` is then the list index of the episode
+        sub-environment ``e`` runs (-1 for a drawn one).
         """
         options = dict(options or {})
-        if seed is not None:
-            seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (self.num_envs,))
-            self._env_seed[:] = seeds
-            self._counter[:] = 0
-            self.sampler.seed = int(seeds[0])
-        if "episodes" in options:
-            self._queue = list(options["episodes"])
-        mask = options.get("reset_mask")
-        envs = (np.arange(self.num_envs) if mask is None
-                else np.flatnonzero(np.asarray(mask, dtype=bool)))
         with self._torch_stream():
-            self._begin_with_seeds(envs)
+            if seed is not None:
+                seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (self.num_envs,))
+                self._env_seed.copy_(torch.as_tensor(seeds.copy(), device=self.torch_device))
+                self._counter.zero_()
+                self.sampler.seed = int(seeds[0])
+            if "episodes" in options:
+                self._plan = list(options["episodes"])
+                self._next_plan = 0
+            m = options.get("reset_mask")
+            if m is None:
+                mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.torch_device)
+            else:
+                mask = torch.as_tensor(np.asarray(m, dtype=bool).reshape(self.num_envs),
+                                       device=self.torch_device)
+            self._begin(mask)
             p_t = self._measure()
-            idx = torch.as_tensor(envs, device=self.torch_device)
-            self._first_observation(idx, p_t)
+            self._first_observation(mask, p_t)
             obs = observation(p_t, self._p_prev, self._goal, self._a_prev)
             info = self._info()
         self._needs_reset = False
         self._sync_out()
         return obs, info
 
-    def _begin_with_seeds(self, envs: np.ndarray) -> None:
-        # per-env seeds: the sampler draws from (seed_e, e, counter)
-        if np.all(self._env_seed == self._env_seed[0]):
-            self.sampler.seed = int(self._env_seed[0])
-            self._begin(envs)
-            return
-        for e in envs:
-            self.sampler.seed = int(self._env_seed[e])
-            self._begin(np.array([e]))
-
     def step(self, actions):
+        """One control step of every sub-environment (module docstring). The only host sync
+        is the check whether any episode ended (``final_obs`` keys); resets are on the device
+        (host work only while an evaluation plan is queued)."""
         if self._needs_reset:
             raise RuntimeError("NavVecEnv.step() before reset()")
-        a = torch.as_tensor(actions, dtype=torch.float32, device=self.torch_device)
-        a = a.reshape(self.num_envs, 4).clamp(-1.0, 1.0)
         with self._torch_stream():
+            a = torch.as_tensor(actions, dtype=torch.float32, device=self.torch_device)
+            a = a.reshape(self.num_envs, 4).clamp(-1.0, 1.0)
             rot = math.radians(MAX_ROTATION_DEG_S)
             self._ctl_t[:, 0] = a[:, 0] * MAX_TRANSLATION_MM_S
             self._ctl_r[:, 0] = a[:, 1] * rot
@@ -579,19 +935,17 @@ class NavVecEnv(gym.vector.VectorEnv):
             self._d_prev.copy_(pl)
             info = self._info()
             done = terminated | truncated
-            ended = np.flatnonzero(done.cpu().numpy())
-            if len(ended):
+            if bool(done.any()):  # the step's one host sync
                 info["final_obs"] = obs.clone()
                 info["_final_obs"] = done.clone()
                 info["final_info"] = {k: v.clone() for k, v in info.items()
                                       if not k.startswith("final") and not k.startswith("_")}
                 info["_final_info"] = done.clone()
-                self._begin_with_seeds(ended)
+                self._begin(done)
                 p_new = self._measure()
-                idx = torch.as_tensor(ended, device=self.torch_device)
-                self._first_observation(idx, p_new)
+                self._first_observation(done, p_new)
                 fresh = observation(self._p_prev, self._p_prev, self._goal, self._a_prev)
-                obs[idx] = fresh[idx]
+                obs = torch.where(done.unsqueeze(1), fresh, obs)
                 for k, v in self._info().items():
                     info[k] = v
         self._sync_out()

@@ -43,23 +43,23 @@ def evaluate(policy: Callable, env: NavVecEnv, episodes: int, seed: int = 0,
     """Run ``episodes`` planned episodes per subtask; returns per task ``success_rate``,
     ``procedure_time_s``, ``path_ratio`` (each mean/std/n) and the per-episode records."""
     plan = env.sampler.schedule(episodes, seed)
-    index = {id(ep): j for j, ep in enumerate(plan)}
     records: dict[int, dict] = {}
     obs, _ = env.reset(seed=seed, options={"episodes": plan})
     limit = max_env_steps or (len(plan) // env.num_envs + 2) * (env.max_steps + 1)
     for _ in range(limit):
         if len(records) == len(plan):
             break
-        running = list(env.episodes)
+        running = env.plan_index.clone()  # which planned episode each env runs (-1: none)
         obs, _, _, _, info = env.step(policy(obs, env))
         if "final_info" not in info:
             continue
         fin = {k: v.detach().cpu().numpy() for k, v in info["final_info"].items()}
+        running = running.cpu().numpy()
         for e in np.flatnonzero(info["_final_info"].cpu().numpy()):
-            j = index.get(id(running[e]))
-            if j is None:
+            j = int(running[e])
+            if j < 0:
                 continue
-            ep = running[e]
+            ep = plan[j]
             records[j] = {"task": ep.task, "patient": env.patients[ep.patient].id,
                           "target_index": ep.target_index, "success": bool(fin["success"][e]),
                           "lower_branch": bool(fin["success_lower_branch"][e]),

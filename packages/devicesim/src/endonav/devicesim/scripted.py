@@ -42,47 +42,44 @@ class ScriptedPolicy:
                  catheter_gap_mm: float = 10.0) -> None:
         self.push, self.slow, self.pull, self.turn = push, slow, pull, turn
         self.approach_mm, self.catheter_gap_mm = approach_mm, catheter_gap_mm
-        self._plan_of: list = []
-        self._on_path: torch.Tensor | None = None
-        self._next_end: torch.Tensor | None = None
+        self._plan_env: NavVecEnv | None = None
 
     def _plan(self, env: NavVecEnv) -> None:
-        """Per env: which global branches lie on the insertion -> target chain, and for each
-        such branch whether the chain continues into a child (the end is a bifurcation to
-        take)."""
+        """Per target branch (global index over the env's vasculatures): which global branches
+        lie on the insertion -> target chain, and for each such branch whether the chain
+        continues into a child at its end (a bifurcation to take). Built once per env; each
+        step then looks its rows up by the env's current target branch, on the device."""
         n_b = int(env.tables.branch_offset[-1])
-        on_path = np.zeros((env.num_envs, n_b), bool)
-        turn_at_end = np.zeros((env.num_envs, n_b), bool)
-        for e, ep in enumerate(env.episodes):
-            g = int(env._env_vasc[e])
-            graph = env.graphs[g]
+        on_path = np.zeros((n_b, n_b), bool)
+        turn_at_end = np.zeros((n_b, n_b), bool)
+        for g, graph in enumerate(env.graphs):
             off = int(env.tables.branch_offset[g])
-            b = graph.branch_index(ep.target.branch)
             parents = {int(x): i for i, x in enumerate(graph.branch_end)}
-            chain = [b]
-            while int(graph.branch_start[chain[-1]]) in parents:
-                chain.append(parents[int(graph.branch_start[chain[-1]])])
-            for k, bi in enumerate(chain):
-                on_path[e, off + bi] = True
-                if k > 0:  # the chain goes on into chain[k - 1] at this branch's end
-                    siblings = np.sum(graph.branch_start == graph.branch_end[bi])
-                    turn_at_end[e, off + bi] = siblings > 1
+            for b in range(len(graph.branch_length)):
+                chain = [b]
+                while int(graph.branch_start[chain[-1]]) in parents:
+                    chain.append(parents[int(graph.branch_start[chain[-1]])])
+                for k, bi in enumerate(chain):
+                    on_path[off + b, off + bi] = True
+                    if k > 0:  # the chain goes on into chain[k - 1] at this branch's end
+                        siblings = np.sum(graph.branch_start == graph.branch_end[bi])
+                        turn_at_end[off + b, off + bi] = siblings > 1
         dev = env.torch_device
         self._on_path = torch.as_tensor(on_path, device=dev)
         self._turn_at_end = torch.as_tensor(turn_at_end, device=dev)
         self._branch_length = torch.as_tensor(np.concatenate(
             [g.branch_length for g in env.graphs]), dtype=torch.float32, device=dev)
-        self._plan_of = list(env.episodes)
+        self._plan_env = env
 
     def __call__(self, obs: torch.Tensor, env: NavVecEnv) -> torch.Tensor:
-        if self._plan_of != list(env.episodes):
+        if self._plan_env is not env:
             self._plan(env)
-        e = torch.arange(env.num_envs, device=env.torch_device)
+        tb = env._target_branch.long()
         b = env._loc_branch.long().clamp_min(0)
         s = env._loc_s
-        on = self._on_path[e, b]
-        past = (b == env._target_branch.long()) & (s > env._target_s + 2.0)
-        near_turn = self._turn_at_end[e, b] & (self._branch_length[b] - s < self.approach_mm)
+        on = self._on_path[tb, b]
+        past = (b == tb) & (s > env._target_s + 2.0)
+        near_turn = self._turn_at_end[tb, b] & (self._branch_length[b] - s < self.approach_mm)
         forward = on & ~past
         wire_t = torch.where(forward, torch.where(near_turn, self.slow, self.push), self.pull)
         wire_r = torch.where(forward & ~near_turn, 0.0, self.turn)

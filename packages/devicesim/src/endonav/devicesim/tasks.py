@@ -13,11 +13,14 @@ Everything here is plain NumPy on the host and deterministic:
   the patient id and the subtask, so every method is evaluated on the same targets; the set can
   be written to and read from JSON.
 - **Episodes** (:class:`EpisodeSampler`). Sub-environment ``e``'s ``k``-th episode is drawn from
-  ``numpy.random.default_rng([seed, e, k])``: its configuration is round robin
-  (``(e + k * num_envs) % n_configurations``), its start point uniform by arc length in the
-  start region, its target one of the configuration's target list, and (training only) its
-  augmentation variant. The same seed therefore gives the same episodes whatever the other
-  sub-environments do.
+  a counter-based hash of ``(seed, e, k)`` (:func:`episode_bits`, three 32-bit draws): its
+  configuration is round robin (``(e + k * num_envs) % n_configurations``), its start point
+  uniform by arc length in the start region (draw 0), its target one of the configuration's
+  target list (draw 1) and (training only) its augmentation variant (draw 2). The hash is
+  integer arithmetic that Python ints, NumPy and torch compute bit for bit alike, so the
+  environment draws the same episodes on the device (``env.NavVecEnv``) as
+  :meth:`EpisodeSampler.episode` does on the host. The same seed therefore gives the same
+  episodes whatever the other sub-environments do.
 - **Augmentation** (training only): height and width factors in [0.7, 1.3] (paper, "Dataset").
   The physics compiles each vasculature once, so a patient gets a pool of ``variants``
   stretched copies (drawn from the dataset seed and the patient id; variant 0 is the patient as
@@ -45,6 +48,36 @@ SPLITS = ("train", "eval", "test")
 def _key(text: str) -> int:
     """A stable 32-bit number for a name (Python's hash() changes between runs)."""
     return zlib.crc32(text.encode())
+
+
+_M32 = 0xFFFFFFFF
+
+
+def _mul32(x, c: int):
+    """``(x * c) mod 2**32`` for ``0 <= x < 2**32`` and a 32-bit constant ``c``, never past
+    2**49 (``c`` in two 16-bit halves): exact on Python ints, NumPy int64 and torch int64."""
+    return (x * (c & 0xFFFF) + (((x * (c >> 16)) & 0xFFFF) << 16)) & _M32
+
+
+def _mix32(x):
+    """A 32-bit integer finaliser (Wellons' "lowbias32") of values in [0, 2**32)."""
+    x = x ^ (x >> 16)
+    x = _mul32(x, 0x7FEB352D)
+    x = x ^ (x >> 15)
+    x = _mul32(x, 0x846CA68B)
+    return x ^ (x >> 16)
+
+
+def episode_bits(seed, env, counter, draw: int):
+    """32 random bits (an integer in [0, 2**32)) for draw ``draw`` of sub-environment ``env``'s
+    ``counter``-th episode under ``seed``: :func:`_mix32` chained over the 32-bit words of the
+    key. Elementwise on Python ints, NumPy int64 arrays and torch int64 tensors (any device)
+    with identical results, so host and device draw the same episodes."""
+    h = _mix32((int(draw) + 0x9E3779B9) & _M32)
+    for word in (counter & _M32, (counter >> 32) & _M32, env & _M32, seed & _M32,
+                 (seed >> 32) & _M32):
+        h = _mix32(h ^ word)
+    return h
 
 
 @dataclass(frozen=True)
@@ -249,11 +282,23 @@ class EpisodeSampler:
                              for c in self.configurations]
         self.augment = bool(augment) and split == "train"
 
-    def episode(self, env: int, counter: int) -> Episode:
-        """Sub-environment ``env``'s ``counter``-th episode."""
-        rng = np.random.default_rng([self.seed, int(env), int(counter)])
-        ci = (int(env) + int(counter) * self.num_envs) % len(self.configurations)
-        return self._draw(ci, rng, env, counter)
+    def episode(self, env: int, counter: int, seed: int | None = None) -> Episode:
+        """Sub-environment ``env``'s ``counter``-th episode (``seed``: this sampler's if None)."""
+        seed = self.seed if seed is None else int(seed)
+        env, counter = int(env), int(counter)
+        ci = (env + counter * self.num_envs) % len(self.configurations)
+        u, ti, var = (episode_bits(seed, env, counter, j) for j in range(3))
+        n_var = len(self.patients[self.configurations[ci]["patient"]].variants)
+        variant = 1 + ((var * (n_var - 1)) >> 32) if (self.augment and n_var > 1) else 0
+        return self._make(ci, u / 2.0**32, (ti * len(self.target_lists[ci])) >> 32, variant,
+                          env, counter)
+
+    def _make(self, ci: int, u: float, ti: int, variant: int, env: int = -1,
+              counter: int = -1) -> Episode:
+        c = self.configurations[ci]
+        start = locate_in_region(self.patients[c["patient"]].regions[c["task"]].start, [u])[0]
+        return Episode(ci, c["patient"], c["task"], c["task_id"], start,
+                       self.target_lists[ci][int(ti)], int(ti), int(variant), env, counter)
 
     def _draw(self, ci: int, rng: np.random.Generator, env: int = -1,
               counter: int = -1, target_index: int | None = None) -> Episode:
