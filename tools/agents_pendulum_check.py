@@ -72,7 +72,11 @@ def main() -> None:
             str(args.threads),
             "--device",
             args.device,
+            "--num-envs",
+            str(args.num_envs),
         ]
+        if args.checkpoint_every:
+            argv += ["--checkpoint-every", str(args.checkpoint_every)]
         if not args.no_early_stop:
             argv += ["--stop-at-return", str(args.threshold)]
         for kv in (TDMPC2_CPU if args.algo == "tdmpc2" else SAC_CPU) + args.set:

@@ -20,9 +20,9 @@ class ObservationWindow:
         window and the position of o_t in it, [E, 1]."""
         self.length = torch.where(first, 0, self.length)
         full = self.length >= self.window
-        if full.any():  # drop the oldest observation of full windows
-            self.seq[full] = torch.roll(self.seq[full], -1, dims=1)
-            self.length = torch.where(full, self.window - 1, self.length)
+        # drop the oldest observation of full windows (no host read of `full`: no GPU sync)
+        self.seq.copy_(torch.where(full[:, None, None], torch.roll(self.seq, -1, 1), self.seq))
+        self.length = torch.where(full, self.window - 1, self.length)
         self.seq[torch.arange(len(obs), device=obs.device), self.length] = obs
         self.length = self.length + 1
         return self.seq, (self.length - 1)[:, None]

@@ -82,7 +82,11 @@ class TDMPC2Config:
     horizon_max: int = 8  # H_max (paper leaves it open; endonav choice)
 
     # --- speed ---------------------------------------------------------------------------------
-    compile: bool = False  # torch.compile the update (and CUDA graphs on a GPU)
+    # On a GPU, capture the whole gradient update (sampled batch copied into static buffers,
+    # forward, backward, both Adam steps, EMA) and each MPPI plan shape as one CUDA graph each
+    # (endonav choice; ignored on the CPU, where the same code runs eagerly).
+    cuda_graph: bool = True
+    compile: bool = False  # torch.compile the update (inside the CUDA graph when cuda_graph)
 
     def __post_init__(self) -> None:
         if self.num_elites > self.num_samples:

@@ -104,14 +104,16 @@ def plan(
     discount: float,
     task: torch.Tensor | None = None,
     eval_mode: bool = False,
+    max_horizon: int | None = None,
 ) -> PlanResult:
     """MPPI with a policy prior, for E environments at once.
 
     z [E, L] latents of the current observations; horizon [E] the horizon H_t of each env;
     prev_mean [E, H_cap, A] the previous step's final mean; first [E] True where an episode
-    just started (no warm start)."""
+    just started (no warm start). `max_horizon` must be `max(horizon)` when given: passing it
+    avoids the device-to-host read (which a CUDA graph capture does not allow)."""
     E, A, H_cap = z.shape[0], model.action_dim, prev_mean.shape[1]
-    H = int(horizon.max())
+    H = int(horizon.max()) if max_horizon is None else int(max_horizon)
     N, N_pi, K = cfg.num_samples, cfg.num_pi_trajs, cfg.iterations
     task_en = None if task is None else task[:, None]  # broadcast over samples
 
@@ -140,7 +142,7 @@ def plan(
         )
 
     # Pick one elite sequence with probability w (eq. mppi_weights); apply its first action.
-    chosen = torch.multinomial(w, 1)  # [E, 1]
+    chosen = sample_categorical(w)  # [E, 1]
     seq = torch.take_along_dim(actions, torch.take_along_dim(elite, chosen, 1)[:, :, None, None], 1)
     action = seq[:, 0, 0]
     if not eval_mode:
@@ -152,6 +154,16 @@ def plan(
     out_mean[:, :H] = mean * valid
     out_std[:, :H] = std * valid
     return PlanResult(action.clamp(-1.0, 1.0), out_mean, out_std, sigma_bar)
+
+
+def sample_categorical(w: torch.Tensor) -> torch.Tensor:
+    """One index per row drawn with probability w [E, n] -> [E, 1].
+
+    The same draw as `torch.multinomial(w, 1)` (whose one-sample path is exactly this
+    exponential race, argmax w / q with q ~ Exp(1)), without the validity checks that read the
+    device from the host and so cannot be captured in a CUDA graph."""
+    q = torch.empty_like(w).exponential_(1)
+    return (w / q).argmax(dim=-1, keepdim=True)
 
 
 def discount_for(episode_length: int, cfg: TDMPC2Config) -> float:
@@ -169,5 +181,6 @@ __all__ = [
     "mppi_return",
     "mppi_update",
     "plan",
+    "sample_categorical",
     "sigma_bar_of",
 ]

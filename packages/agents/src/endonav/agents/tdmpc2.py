@@ -3,9 +3,18 @@
 The update follows the TD-MPC2 reference line by line: a latent rollout over `horizon` steps with
 joint-embedding consistency, two-hot reward and value losses weighted rho^t, TD targets from the
 EMA target Qs with the policy prior's action, then a policy update on detached latents against
-scaled Q with a small entropy bonus, then the EMA step."""
+scaled Q with a small entropy bonus, then the EMA step.
+
+On a GPU (`cfg.cuda_graph`, the default) the whole update is one CUDA graph: the sampled batch is
+copied into static input buffers, and forward, both backward passes, gradient clipping, both
+Adam steps (`capturable=True`) and the EMA step replay with a single launch; the losses come back
+as device tensors. Each MPPI plan shape (number of environments, horizon, eval mode) is captured
+the same way. The graphs run the same code as the eager path (`_update`, `_plan_body`); on the
+CPU that code simply runs eagerly."""
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 import torch
@@ -26,9 +35,11 @@ class RunningScale(torch.nn.Module):
         super().__init__()
         self.tau = tau
         self.register_buffer("value", torch.ones(()))
+        # the quantiles as a device tensor (a host list would be a copy inside a CUDA graph)
+        self.register_buffer("_q", torch.tensor([0.05, 0.95]), persistent=False)
 
     def update(self, q: torch.Tensor) -> None:
-        lo, hi = torch.quantile(q.detach().flatten().float(), q.new_tensor([0.05, 0.95]))
+        lo, hi = torch.quantile(q.detach().flatten().float(), self._q)
         self.value.lerp_(torch.clamp(hi - lo, min=1.0), self.tau)
 
 
@@ -55,6 +66,27 @@ class TDMPC2ActingState:
         self.window.load_state_dict(s["window"])
         for k in ("prev_mean", "horizon", "sigma_bar"):
             getattr(self, k).copy_(s[k])
+
+
+LOSS_KEYS = (
+    "consistency_loss",
+    "reward_loss",
+    "value_loss",
+    "pi_loss",
+    "total_loss",
+    "grad_norm",
+    "pi_scale",
+)
+GRAPH_WARMUP = 2  # eager updates (on a side stream) before the update graph is captured
+
+
+class _PlanGraph:
+    """Static inputs, outputs and the CUDA graph of one MPPI plan shape."""
+
+    def __init__(self, inputs: tuple):
+        self.inputs = tuple(None if x is None else x.clone() for x in inputs)
+        self.graph: torch.cuda.CUDAGraph | None = None
+        self.outputs: tuple | None = None
 
 
 class TDMPC2:
@@ -88,9 +120,18 @@ class TDMPC2:
         self.scale = RunningScale(cfg.tau).to(self.device)
         self.model.eval()
         self.num_updates = 0
+        # CUDA graphs: `use_graph` on the CPU runs the graphed path's code eagerly (tests).
+        self.use_graph = bool(cfg.cuda_graph and self.device.type == "cuda")
+        self.graph_error: str | None = None  # why capture failed (then the update is eager)
+        self._static: tuple | None = None  # static batch buffers the update graph reads
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._graph_out: torch.Tensor | None = None  # [len(LOSS_KEYS)] written by the graph
+        self._warm = 0
+        self._plan_graphs: dict[tuple, _PlanGraph] = {}
         self._update_fn = self._update
-        if cfg.compile:
-            mode = "reduce-overhead" if self.device.type == "cuda" else None
+        if cfg.compile:  # inside our own graph: plain inductor kernels, no cudagraph trees
+            cuda = self.device.type == "cuda"
+            mode = "reduce-overhead" if cuda and not self.use_graph else None
             self._update_fn = torch.compile(self._update, mode=mode)
 
     @property
@@ -118,42 +159,142 @@ class TDMPC2:
             None if task is None else torch.as_tensor(np.asarray(task), device=self.device).long()
         )
         seq, pos = state.window.push(obs, first)
-        z = self.model.encode(self.model.observe(seq, pos)[:, 0], task)
         if not c.mpc:
+            z = self.model.encode(self.model.observe(seq, pos)[:, 0], task)
             a, mean_a, _ = self.model.pi(z, task)
             return (mean_a if eval_mode else a).cpu().numpy()
         state.horizon = torch.where(first, c.horizon, state.horizon)  # H_0 = H_base
-        result = plan(
-            self.model, z, state.horizon, state.prev_mean, first, c, self.discount, task, eval_mode
-        )
-        state.prev_mean = result.mean
-        state.sigma_bar = result.sigma_bar
+        inputs = (seq, pos, state.horizon, state.prev_mean, first, task)
+        if self.use_graph:
+            action, mean, sigma_bar = self._plan_graphed(inputs, eval_mode)
+        else:
+            action, mean, sigma_bar = self._plan_body(inputs, eval_mode, None)
+        state.prev_mean = mean
+        state.sigma_bar = sigma_bar
         state.last_horizon = state.horizon.clone()
         if c.adaptive_horizon:  # eq. (H): the horizon of the next control step
             state.horizon = adaptive_horizon(
-                result.sigma_bar, c.horizon, c.horizon_max, c.horizon_tau, c.horizon_alpha
+                sigma_bar, c.horizon, c.horizon_max, c.horizon_tau, c.horizon_alpha
             )
-        return result.action.cpu().numpy()
+        return action.cpu().numpy()
+
+    def _plan_body(self, inputs: tuple, eval_mode: bool, max_horizon: int | None):
+        """Encode o_t and plan: (action [E, A], final mean [E, H_cap, A], sigma_bar [E])."""
+        seq, pos, horizon, prev_mean, first, task = inputs
+        m, c = self.model, self.cfg
+        z = m.encode(m.observe(seq, pos)[:, 0], task)
+        r = plan(m, z, horizon, prev_mean, first, c, self.discount, task, eval_mode, max_horizon)
+        return r.action, r.mean, r.sigma_bar
+
+    def _plan_graphed(self, inputs: tuple, eval_mode: bool):
+        """`_plan_body` through one CUDA graph per (envs, horizon, eval mode, tasks): the first
+        call of a shape runs eagerly (warm-up), the second captures, later ones replay."""
+        H = int(inputs[2].max())  # the rollout length fixes the graph (one host read per step)
+        if self.device.type != "cuda":
+            return self._plan_body(inputs, eval_mode, H)
+        key = (inputs[0].shape[0], H, bool(eval_mode), inputs[5] is not None)
+        entry = self._plan_graphs.get(key)
+        if entry is None:  # warm-up: eager, on a side stream
+            self._plan_graphs[key] = entry = _PlanGraph(inputs)
+            return self._on_side_stream(lambda: self._plan_body(entry.inputs, eval_mode, H))
+        for dst, src in zip(entry.inputs, inputs, strict=True):
+            if dst is not None:
+                dst.copy_(src)
+        if entry.graph is None:
+            graph = torch.cuda.CUDAGraph()
+            with torch.cuda.graph(graph):
+                entry.outputs = self._plan_body(entry.inputs, eval_mode, H)
+            entry.graph = graph
+        entry.graph.replay()
+        return tuple(o.clone() for o in entry.outputs)
+
+    def _on_side_stream(self, fn):
+        """Run `fn` on a side stream and wait for it (CUDA graph warm-up, as the docs ask)."""
+        stream = torch.cuda.Stream(self.device)
+        stream.wait_stream(torch.cuda.current_stream(self.device))
+        with torch.cuda.stream(stream):
+            out = fn()
+        torch.cuda.synchronize(self.device)  # rare: nothing crosses streams unfinished
+        return out
 
     # --- learning ------------------------------------------------------------------------------
-    def update(self, buffer: ReplayBuffer) -> dict[str, float]:
+    def update(self, buffer: ReplayBuffer) -> dict[str, torch.Tensor]:
+        """One gradient update on a batch sampled from `buffer`. Returns the losses (keys
+        `LOSS_KEYS`) as 0-d tensors on the agent's device: `float()` them only when needed,
+        since that waits for the GPU."""
         c = self.cfg
         b = buffer.sample(c.batch_size, c.horizon, self.history)
-        dev = self.device
-        self.model.train()
-        if self.cfg.compile and dev.type == "cuda":
-            torch.compiler.cudagraph_mark_step_begin()
-        out = self._update_fn(
-            b.obs_seq.to(dev, non_blocking=True),
-            b.pos.to(dev),
-            b.action.to(dev),
-            b.reward.to(dev),
-            b.terminated.to(dev),
-            b.task.to(dev) if c.num_tasks > 1 else None,
+        batch = (
+            b.obs_seq,
+            b.pos,
+            b.action,
+            b.reward,
+            b.terminated,
+            b.task if c.num_tasks > 1 else None,
         )
-        self.model.eval()
+        if self.use_graph:
+            out = self._update_graphed(batch)
+        else:
+            dev = self.device
+            self.model.train()
+            if c.compile and dev.type == "cuda":
+                torch.compiler.cudagraph_mark_step_begin()
+            out = self._update_fn(*(None if x is None else x.to(dev) for x in batch))
+            self.model.eval()
         self.num_updates += 1
         return out
+
+    def _update_graphed(self, batch: tuple) -> dict[str, torch.Tensor]:
+        """The update through static input buffers: eager warm-up updates, then one capture,
+        then a replay per call. Every call is exactly one gradient update."""
+        if self._static is None:
+            self._static = tuple(
+                None if x is None else torch.empty_like(x, device=self.device) for x in batch
+            )
+        for dst, src in zip(self._static, batch, strict=True):
+            if dst is not None:
+                dst.copy_(src, non_blocking=True)
+        if self.device.type != "cuda":  # the graph's code, eagerly
+            return dict(zip(LOSS_KEYS, self._graph_body().unbind(0), strict=True))
+        if self._graph is None:
+            if self._warm < GRAPH_WARMUP:  # Adam's state and the libraries' handles exist after
+                self._warm += 1
+                stats = self._on_side_stream(self._graph_body)
+                return dict(zip(LOSS_KEYS, stats.unbind(0), strict=True))
+            if not self._capture_update():
+                return dict(zip(LOSS_KEYS, self._graph_body().unbind(0), strict=True))
+        self._graph.replay()
+        return dict(zip(LOSS_KEYS, self._graph_out.clone().unbind(0), strict=True))
+
+    def _graph_body(self) -> torch.Tensor:
+        """What the update graph holds: `_update` on the static batch, losses stacked."""
+        self.model.train()
+        try:
+            out = self._update_fn(*self._static)
+        finally:
+            self.model.eval()
+        return torch.stack([out[k].float() for k in LOSS_KEYS])
+
+    def _capture_update(self) -> bool:
+        graph = torch.cuda.CUDAGraph()
+        try:
+            with torch.cuda.graph(graph):
+                self._graph_out = self._graph_body()
+        except Exception as err:  # fall back to eager updates for good, and say so
+            self.use_graph = False
+            self.graph_error = f"{type(err).__name__}: {err}"
+            warnings.warn(f"TD-MPC2 update not graphed, running eagerly: {err}", stacklevel=3)
+            self.optim.zero_grad(set_to_none=True)
+            self.pi_optim.zero_grad(set_to_none=True)
+            self._graph_out = None
+            return False
+        self._graph = graph
+        return True
+
+    def reset_graphs(self) -> None:
+        """Forget the captured graphs (they hold the optimisers' state tensors by address)."""
+        self._graph, self._graph_out, self._warm = None, None, 0
+        self._plan_graphs.clear()
 
     def _update(self, obs_seq, pos, action, reward, terminated, task):
         c, m = self.cfg, self.model
@@ -235,3 +376,11 @@ class TDMPC2:
         self.pi_optim.load_state_dict(state["pi_optim"])
         self.scale.load_state_dict(state["scale"])
         self.num_updates = int(state["num_updates"])
+        cuda = self.device.type == "cuda"
+        for opt in (self.optim, self.pi_optim):  # a checkpoint may come from the other device
+            for g in opt.param_groups:
+                g["capturable"] = cuda
+            for p, st in opt.state.items():
+                if torch.is_tensor(st.get("step")):
+                    st["step"] = st["step"].to(p.device if cuda else "cpu", torch.float32)
+        self.reset_graphs()  # Adam's state tensors were replaced: capture again

@@ -296,7 +296,7 @@ class Trainer:
                 f"{path}: holds a {tree['algo']} run on {tree['env']}, not "
                 f"{self.algo} on {self.env_id}"
             )
-        if tree["config"] != dataclasses.asdict(self.agent.cfg):
+        if _learning_config(tree["config"]) != _learning_config(dataclasses.asdict(self.agent.cfg)):
             raise CheckpointError(f"{path}: its config differs from the agent's")
         self.agent.load_state_dict(tree["agent"])
         self.acting.load_state_dict(tree["acting"])
@@ -313,6 +313,15 @@ class Trainer:
         self.first = np.ones(self.num_envs, bool)
         self.ep_return[:], self.ep_len[:] = 0.0, 0
         torch.set_rng_state(tree["torch_rng"])
+
+
+SPEED_ONLY_FIELDS = ("compile", "cuda_graph")  # how the update runs, not what it computes
+
+
+def _learning_config(cfg: dict) -> dict:
+    """A config without the speed-only switches: a checkpoint resumes with or without CUDA
+    graphs / torch.compile, and checkpoints written before a switch existed still load."""
+    return {k: v for k, v in cfg.items() if k not in SPEED_ONLY_FIELDS}
 
 
 def _parse_overrides(pairs: list[str], cfg):
