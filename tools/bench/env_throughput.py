@@ -134,7 +134,7 @@ def run(n, args, patients):
     _physics_step(env)
     _sync(env)
     reps = []
-    for r in range(args.repeats):
+    for r in range(0 if args.overhead_only else args.repeats):
         env.reset(seed=r)
         _sync(env)
         t0 = time.perf_counter()
@@ -155,16 +155,53 @@ def run(n, args, patients):
         reps.append({"physics_steps_per_s": physics, "env_steps_per_s": full,
                      "ratio": full / physics, "fault_fraction": fault_fraction,
                      "resets_per_step": int(resets) / args.steps})
-    med = {k: statistics.median(rp[k] for rp in reps) for k in reps[0]}
+    med = {k: statistics.median(rp[k] for rp in reps) for k in reps[0]} if reps else {}
     row = {"envs": n, "steps": args.steps, "repeats": args.repeats,
            "build_s": round(build_s, 2), **med, "runs": reps}
     if args.profile:
         row["profile"] = profile_step(env, act)
-    print(f"{n:6d} envs  physics {med['physics_steps_per_s']:10.1f}/s  env "
-          f"{med['env_steps_per_s']:10.1f}/s  ratio {med['ratio']:.3f}  faulted "
-          f"{med['fault_fraction']:.3f}  resets/step {med['resets_per_step']:.2f}", flush=True)
+    if med:
+        print(f"{n:6d} envs  physics {med['physics_steps_per_s']:10.1f}/s  env "
+              f"{med['env_steps_per_s']:10.1f}/s  ratio {med['ratio']:.3f}  faulted "
+              f"{med['fault_fraction']:.3f}  resets/step {med['resets_per_step']:.2f}",
+              flush=True)
+    if args.overhead or args.overhead_only:
+        rate = args.fault_rate
+        if rate is None:
+            rate = max(med.get("resets_per_step", 0.0) / n, 0.01)
+        row.update(overhead(env, act, rate, args))
+        print(f"{n:6d} envs  env overhead {row['overhead_ms_per_step']:.2f} ms/step (physics "
+              f"stubbed, {rate:.3f} of the envs faulting per step)", flush=True)
     del env
     return row
+
+
+def overhead(env, act, rate: float, args) -> dict:
+    """Everything ``env.step`` does besides the physics: the solver replaced by a stub that
+    flags a ``rate`` share of the sub-environments as faulted each step (so that many resets
+    happen). Spoils ``env`` (call last)."""
+    n = env.num_envs
+    gen = torch.Generator(device=env.torch_device).manual_seed(0)
+
+    def stub(*_a, **_k):
+        with env._torch_stream():
+            hit = torch.rand(n, generator=gen, device=env.torch_device) < rate
+            env._fault.copy_(hit.to(env._fault.dtype))
+
+    env._graph = None
+    env.solver.step = stub
+    times = []
+    for r in range(args.repeats):
+        env.reset(seed=r)
+        env.step(act)
+        _sync(env)
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            env.step(act)
+        _sync(env)
+        times.append((time.perf_counter() - t0) / args.steps * 1e3)
+    return {"overhead_ms_per_step": statistics.median(times), "overhead_runs_ms": times,
+            "overhead_fault_rate": rate}
 
 
 def table(result: dict) -> str:
@@ -175,9 +212,16 @@ def table(result: dict) -> str:
              "| envs | physics env-steps/s | env env-steps/s | env / physics | faulted after "
              "physics run | resets / env step |", "|---|---|---|---|---|---|"]
     for r in result["rows"]:
-        lines.append(f"| {r['envs']} | {r['physics_steps_per_s']:,.0f} | "
-                     f"{r['env_steps_per_s']:,.0f} | {r['ratio']:.2f} | "
-                     f"{r['fault_fraction']:.3f} | {r['resets_per_step']:.2f} |")
+        if "ratio" in r:
+            lines.append(f"| {r['envs']} | {r['physics_steps_per_s']:,.0f} | "
+                         f"{r['env_steps_per_s']:,.0f} | {r['ratio']:.2f} | "
+                         f"{r['fault_fraction']:.3f} | {r['resets_per_step']:.2f} |")
+    over = [r for r in result["rows"] if "overhead_ms_per_step" in r]
+    if over:
+        lines += ["", "| envs | env overhead ms/step (physics stubbed) | stub fault rate |",
+                  "|---|---|---|"]
+        lines += [f"| {r['envs']} | {r['overhead_ms_per_step']:.2f} | "
+                  f"{r['overhead_fault_rate']:.3f} |" for r in over]
     return "\n".join(lines)
 
 
@@ -192,6 +236,13 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--overhead", action="store_true",
+                    help="also time env.step with the physics stubbed out (overhead())")
+    ap.add_argument("--overhead-only", action="store_true",
+                    help="only the stubbed-physics overhead (CPU proxy at large sizes)")
+    ap.add_argument("--fault-rate", type=float, default=None,
+                    help="share of envs the stub faults per step (default: the measured "
+                         "resets per step / envs, at least 0.01)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True

@@ -1,5 +1,6 @@
 """The navigation vector environment: reward equation, success threshold, truncation,
-autoreset semantics, determinism, and Gymnasium's env checker."""
+autoreset semantics, determinism, Gymnasium's env checker, and the device-side episode starts
+(same episodes as the host sampler, same rods as the NumPy layout, one host sync per step)."""
 
 import math
 
@@ -15,7 +16,9 @@ from endonav.devicesim.env import (
     NavConfig,
     NavEnv,
     NavVecEnv,
+    rods_along_paths,
 )
+from endonav.devicesim.model import frame_for_direction
 from endonav.devicesim.tasks import NavPatient
 from endonav.vessel_builder.regions import Interval, TaskRegion
 from endonav.vessel_builder.tree import VesselTree
@@ -138,3 +141,118 @@ def test_registered_id_makes_the_default_single_env():
     assert obs.shape == (18,) and "distance" in info
     _, r, te, tr, info = env.step(np.zeros(4, np.float32))
     assert math.isfinite(r)
+
+
+# ---------------------------------------------------------------------------------------------
+# episode starts on the device
+
+
+@pytest.fixture(scope="module")
+def branching_env():
+    """Synthetic patient 0 with two augmentation copies, both devices, training episodes."""
+    from endonav.vessel_builder.synth import synth_patient
+
+    pat = NavPatient.make("p0", synth_patient(0)[0], None, variants=2, seed=7)
+    return NavVecEnv([pat], num_envs=12, split="train", seed=3,
+                     config=NavConfig(devices="wire+catheter"))
+
+
+def _reference_start(env, ep):
+    """The former host-side start: path_points + rods_along_paths in NumPy."""
+    pat = env.patients[ep.patient]
+    g = env._vasc_offset[ep.patient] + ep.variant
+    tree, graph = env.trees[g], env.graphs[g]
+    start = ep.start.on(pat.tree, tree)
+    path = graph.path_points(graph.branch_index(start.branch), start.s)
+    length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+    frame = frame_for_direction(tree.insertion_direction)
+    rods = []
+    for d, spec in enumerate(env.specs):
+        ell = float(np.clip(length - (env.config.catheter_behind_mm if d else 0.0),
+                            spec.min_inserted_length, spec.length))
+        x, u, q = rods_along_paths([path], spec, [ell], frame[None])
+        rods.append((x[0], u[0], q[0], ell))
+    return g, rods, ep.target.on(pat.tree, tree).point(tree)
+
+
+def test_device_starts_match_the_host_sampler_and_the_numpy_rod_layout(branching_env):
+    env = branching_env
+    env.reset(seed=3)
+    seen = set()
+    for round_ in range(2):
+        for e, ep in enumerate(env.episodes):
+            # the device drew the episode the host sampler gives for (seed, env, counter)
+            assert ep == env.sampler.episode(e, round_ if e % 2 else 0, 3)
+            g, rods, target = _reference_start(env, ep)
+            seen.add((ep.task, ep.variant))
+            assert int(env._env_vasc[e]) == g
+            assert int(env._config_index[e]) == ep.config_index
+            assert int(env._target_index[e]) == ep.target_index
+            assert np.allclose(env._target_point[e].numpy(), target, atol=1e-4)
+            for d, spec in enumerate(env.specs):
+                o, so, n = env.model.vertex_offsets[d], env.model.segment_offsets[d], \
+                    spec.n_vertices
+                x, u, q, ell = rods[d]
+                assert abs(float(env._ins[e, d]) - ell) < 1e-3
+                assert np.allclose(env._pos[e, o:o + n].numpy(), x, atol=1e-3)
+                assert np.allclose(env._mat[e, o:o + n].numpy(), u, atol=1e-3)
+                assert np.allclose(env._quat[e, so:so + n - 1].numpy(), q, atol=1e-5)
+        env.reset(options={"reset_mask": np.arange(env.num_envs) % 2 == 1})
+    assert len({t for t, _ in seen}) >= 3 and {v for _, v in seen} == {1, 2}
+
+
+def test_an_envs_episodes_do_not_depend_on_the_other_envs(branching_env):
+    env = branching_env
+
+    def firsts(masks):
+        env.reset(seed=[9, 9, 4] + [9] * (env.num_envs - 3))
+        out = [(int(env._config_index[0]), int(env._target_index[0]),
+                env._pos[0, 0].clone())]
+        for m in masks:
+            env.reset(options={"reset_mask": m})
+            out.append((int(env._config_index[0]), int(env._target_index[0]),
+                        env._pos[0, 0].clone()))
+        return out
+
+    only0 = np.arange(env.num_envs) == 0
+    a = firsts([only0, only0])
+    b = firsts([np.ones(env.num_envs, bool), only0 | (np.arange(env.num_envs) == 2)])
+    assert [x[:2] for x in a] == [x[:2] for x in b]
+    assert all(torch.equal(x[2], y[2]) for x, y in zip(a, b, strict=True))
+    # and env 2 (seed 4) draws its own stream
+    assert env.episodes[2] == env.sampler.episode(2, 2, 4)  # its third episode
+
+
+def test_a_step_with_resets_makes_one_host_sync():
+    """Every sub-environment ends every step (max_steps=1): the autoreset runs each step, and
+    the step still reads the device once (whether anything ended) and copies nothing."""
+    env = make(n=3, radius=3.0, max_steps=1)
+    act = torch.zeros(3, 4)
+    env.reset(seed=0)
+    env.step(act)
+    calls = {}
+    saved = []
+
+    def wrap(owner, name, host_only=False):
+        orig = getattr(owner, name)
+
+        def w(*a, **k):
+            if not host_only or isinstance(a[0], (np.ndarray, list, tuple, int, float)):
+                calls[name] = calls.get(name, 0) + 1
+            return orig(*a, **k)
+
+        saved.append((owner, name, orig))
+        setattr(owner, name, w)
+
+    for name in ("item", "cpu", "numpy", "tolist", "__bool__", "__int__", "__float__"):
+        wrap(torch.Tensor, name)
+    wrap(torch, "as_tensor", True)
+    wrap(torch, "tensor", True)
+    try:
+        out = [env.step(act) for _ in range(3)]
+    finally:
+        for owner, name, orig in reversed(saved):
+            setattr(owner, name, orig)
+    assert calls == {"__bool__": 3}
+    assert all(tr.all() and "final_obs" in info for _, _, _, tr, info in out)
+    assert out[-1][4]["steps"].tolist() == [0, 0, 0]

@@ -38,10 +38,20 @@ region or reached the target; other tasks: equal to ``success``).
 
 **Episodes** (:mod:`endonav.devicesim.tasks`): each reset of sub-environment ``e`` draws its
 next episode from ``(seed, e, counter)``; ``reset(options={"episodes": [...]})`` queues fixed
-episodes (an evaluation plan) that sub-environments take in order as they reset, and
-``reset(options={"reset_mask": mask})`` restarts only the masked ones. The devices are placed
-along the centerline path from the insertion to the start point (the wire tip on it, the
-catheter ``catheter_behind_mm`` behind it), straight tips, at rest.
+episodes (an evaluation plan) that sub-environments take in order as they reset
+(``plan_index`` tells which), and ``reset(options={"reset_mask": mask})`` restarts only the
+masked ones. The devices are placed along the centerline path from the insertion to the start
+point (the wire tip on it, the catheter ``catheter_behind_mm`` behind it), straight tips, at
+rest.
+
+**On the device**: starting episodes needs no host work (except while a plan is queued). The
+draws are a counter hash that torch evaluates for all sub-environments at once, bit for bit
+equal to ``EpisodeSampler.episode`` on the host; :class:`EpisodeTables` (built once) holds the
+path polylines, the start-draw -> path-arc knots and the target rows per (configuration,
+target, variant); :func:`lay_rods_kernel` lays the rods along the paths, matching the NumPy
+reference :func:`rods_along_paths`. A step makes one host sync (whether any episode ended, for
+the ``final_obs`` keys); ``episodes`` rebuilds :class:`Episode` objects on the host for
+inspection only.
 """
 
 from __future__ import annotations
@@ -66,6 +76,7 @@ from endonav.devicesim.observation import (
     points_along,
 )
 from endonav.devicesim.pathlength import CenterlineGraph, PathLengthTables
+from endonav.devicesim.rod_kernels import capture_laid_rest
 from endonav.devicesim.solver import CONTROL_DT, SolverConfig, SolverCosseratDirect
 from endonav.devicesim.tasks import (
     Episode,
@@ -114,7 +125,8 @@ class NavConfig:
 
 # ---------------------------------------------------------------------------------------------
 # placing a rod along a centerline path (the physics' reset puts devices straight on the access
-# axis; until it offers pre-insertion to a point, this writes the State directly)
+# axis; until it offers pre-insertion to a point, this writes the State directly). The NumPy
+# functions are the reference; the environment uses lay_rods_kernel below.
 
 
 def material_coordinates(spec: DeviceSpec, inserted) -> np.ndarray:
@@ -587,6 +599,8 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._next_plan = 0
         self._env_seed.fill_(int(seed))
         self._needs_reset = True
+        if self._stream is not None:  # tables were built on torch's stream; ours reads them
+            torch.cuda.synchronize(self.torch_device)
 
     # -------------------------------------------------------------------- construction
     def _build_physics(self) -> None:
@@ -760,9 +774,10 @@ class NavVecEnv(gym.vector.VectorEnv):
         """``dst[mask] = value[mask]`` in place without a host sync (a boolean index would
         count the mask on the host)."""
         m = mask.view(-1, *([1] * (dst.dim() - 1)))
-        if not torch.is_tensor(value):
-            value = torch.tensor(value, dtype=dst.dtype, device=dst.device)
-        dst.copy_(torch.where(m, value.to(dst.dtype), dst))
+        if torch.is_tensor(value):
+            dst.copy_(torch.where(m, value.to(dst.dtype), dst))
+        else:  # a Python scalar: no host-to-device copy (that would sync the stream)
+            dst.masked_fill_(m, value)
 
     def _begin(self, mask: torch.Tensor) -> None:
         """Start the next episode of the sub-environments in ``mask`` (bool [E], on the
@@ -852,6 +867,14 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._lay_arc.copy_(arc)
         wp.launch(lay_rods_kernel, dim=self.num_envs * len(self.specs), device=self.device,
                   stream=self._stream, inputs=self._lay_inputs)
+        # the laid shape is the rods' rest shape at first; they relax to their own over
+        # SolverConfig.shape_relax_time (endonav.devicesim.solver.relax_envs)
+        m = self.model
+        wp.launch(capture_laid_rest, dim=self.num_envs * len(self.specs), device=self.device,
+                  stream=self._stream, inputs=[
+                      m.layout, m.dev, self._lay_inputs[0], m.env_insertion_frame,
+                      self.state.rotation, self.state.orientations, self.state.laid_rest,
+                      self.state.tip_shape])
 
     def _first_observation(self, mask: torch.Tensor, p_t: torch.Tensor) -> None:
         """After _begin + _measure: d_0 and p_{t-1} of the new episodes."""
@@ -871,6 +894,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         sub-environment ``e`` runs (-1 for a drawn one).
         """
         options = dict(options or {})
+        self._sync_in()
         with self._torch_stream():
             if seed is not None:
                 seeds = np.broadcast_to(np.asarray(seed, dtype=np.int64), (self.num_envs,))
@@ -901,6 +925,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         (host work only while an evaluation plan is queued)."""
         if self._needs_reset:
             raise RuntimeError("NavVecEnv.step() before reset()")
+        self._sync_in()
         with self._torch_stream():
             a = torch.as_tensor(actions, dtype=torch.float32, device=self.torch_device)
             a = a.reshape(self.num_envs, 4).clamp(-1.0, 1.0)
@@ -950,6 +975,12 @@ class NavVecEnv(gym.vector.VectorEnv):
                     info[k] = v
         self._sync_out()
         return obs, reward, terminated, truncated, info
+
+    def _sync_in(self) -> None:
+        """Our stream waits for the caller's torch stream (actions made there), no host sync."""
+        if self._stream is not None:
+            wp.stream_to_torch(self._stream).wait_stream(
+                torch.cuda.current_stream(self.torch_device))
 
     def _sync_out(self) -> None:
         if self._stream is not None:

@@ -27,6 +27,7 @@ from endonav.vessel_builder.render import view_axes
 
 TRACKED_MM = (0.0, 2.0, 4.0)  # paper: three points 2 mm apart starting at the tip
 OBS_SIZE = 18
+_QUERIES: dict = {}  # points_along's material coordinates per (at, dtype, device)
 
 
 def points_along(positions: torch.Tensor, material: torch.Tensor,
@@ -36,7 +37,10 @@ def points_along(positions: torch.Tensor, material: torch.Tensor,
     ``positions`` [E, n, 3] and ``material`` [E, n] (ascending from 0 at the tip). Returns
     [E, len(at), 3]; a coordinate beyond the rod's end gives its last vertex.
     """
-    q = torch.as_tensor(at, dtype=material.dtype, device=material.device)
+    key = (tuple(float(x) for x in at), material.dtype, material.device)
+    q = _QUERIES.get(key)
+    if q is None:  # made once: a host-to-device copy per call would sync a CUDA stream
+        q = _QUERIES[key] = torch.tensor(key[0], dtype=material.dtype, device=material.device)
     q = q.expand(material.shape[0], -1).contiguous()
     n = material.shape[1]
     hi = torch.searchsorted(material.contiguous(), q).clamp(1, n - 1)
