@@ -176,6 +176,8 @@ def main(argv=None):
     ap.add_argument("--reset", choices=["path", "straight"], default="path")
     ap.add_argument("--contact-filter", type=float, default=None)
     ap.add_argument("--damping", type=float, default=None, help="1/s, linear (SolverConfig)")
+    ap.add_argument("--max-stretch", type=float, default=None,
+                    help="segment length / rest length that flags a fault (SolverConfig)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -188,7 +190,9 @@ def main(argv=None):
                           contact_filter=(base.contact_filter if args.contact_filter is None
                                           else args.contact_filter),
                           damping=base.damping if args.damping is None else args.damping,
-                          angular_damping=max(base.angular_damping, args.damping or 0.0))
+                          angular_damping=max(base.angular_damping, args.damping or 0.0),
+                          max_stretch=(base.max_stretch if args.max_stretch is None
+                                       else args.max_stretch))
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
                   max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)

@@ -176,5 +176,66 @@ def test_devices_pre_inserted_along_a_centerline_path_lie_in_the_lumen():
     br = SimpleNamespace(name="b", points=pts)
     tree = SimpleNamespace(branches=[br], insertion_point=pts[0],
                            path_from_root=lambda name: [br])
-    path = centerline_path(tree, target=pts[60] + 0.1)
+    path = centerline_path(tree, target=pts[60] + 0.1, smooth=0)
     assert len(path) == 61 and np.allclose(path[-1], pts[60])
+
+
+def test_smooth_path_rounds_a_junction_corner_inside_the_lumen():
+    """A T-junction path (straight, then a 90 degree corner) comes back with the corner rounded,
+    every point `clearance` inside the lumen, the start kept and the length nearly kept."""
+    from endonav.devicesim import smooth_path
+
+    leg1 = np.stack([np.arange(0.0, 50.0, 1.0), np.zeros(50), np.zeros(50)], 1)
+    leg2 = np.stack([np.full(50, 50.0), np.arange(0.0, 50.0, 1.0), np.zeros(50)], 1)
+    raw = np.vstack([leg1, leg2])
+    p0 = np.vstack([leg1[:-1], leg2[:-1]])
+    p1 = np.vstack([leg1[1:], leg2[1:]])
+    r = np.full(len(p0), 4.0)
+    tubes = TubeSet(p0, p1, r, r.copy(), raw[0], np.array([1.0, 0.0, 0.0]), "corner")
+    out = smooth_path(raw, [1.0, 0.0, 0.0], sigma=3.0, tubes=tubes, clearance=0.6)
+    t = np.diff(out, axis=0)
+    t /= np.linalg.norm(t, axis=1, keepdims=True)
+    turn = np.degrees(np.arccos(np.clip((t[1:] * t[:-1]).sum(1), -1.0, 1.0)))
+    assert turn.max() < 10.0  # the raw path turns 90 degrees at one point
+    assert np.allclose(out[0], raw[0])
+    assert tubes.signed_distance(out[1:]).max() < -0.6
+    raw_len = np.linalg.norm(np.diff(raw, axis=0), axis=1).sum()
+    assert raw_len - 3.0 < np.linalg.norm(np.diff(out, axis=0), axis=1).sum() <= raw_len
+    # a tube too narrow for any rounding: the raw corner is kept (resampled)
+    thin = TubeSet(p0, p1, np.full(len(p0), 0.7), np.full(len(p0), 0.7), raw[0],
+                   np.array([1.0, 0.0, 0.0]), "thin")
+    kept = smooth_path(raw, [1.0, 0.0, 0.0], sigma=3.0, tubes=thin, clearance=0.6)
+    assert np.min(np.linalg.norm(kept - [50.0, 0.0, 0.0], axis=1)) < 1e-9
+    with pytest.raises(ValueError, match="polyline"):
+        smooth_path(np.array([[0.0, 0.0, np.nan], [1.0, 0.0, 0.0]]))
+
+
+def test_a_rod_laid_along_a_bend_starts_at_rest_and_relaxes_to_its_own_shape():
+    """reset_envs(path_points=...) declares the laid shape the rest shape (relax_envs): in free
+    space the first substep barely moves the rod (its rest shape moves 1/75 of the way);
+    after SolverConfig.shape_relax_time the rest shape is the device's own (tip_shape 1) and
+    the wire has sprung straight. With shape_relax_time = 0 the same reset springs at once."""
+    pts, _ = bend_tube()
+    moved = {}
+    for relax in (0.5, 0.0):
+        b = ModelBuilder([GUIDEWIRE_0035])
+        b.add_free_envs(1, insertion_direction=(1.0, 0.0, 0.0))
+        model = b.finalize("cpu")
+        state = model.state()
+        reset_envs(model, state, inserted_length=[120.0], path_points=pts)
+        assert state.tip_shape.numpy()[0] == 0.0
+        x0 = state.positions.numpy().copy()
+        solver = SolverCosseratDirect(model, SolverConfig(shape_relax_time=relax))
+        solver.step(state, state, model.control(), dt=1.0 / 150.0)
+        moved[relax] = np.abs(state.positions.numpy() - x0).max()
+        if relax > 0:
+            for _ in range(8):  # 8 control steps = 1.07 s > 0.5 s
+                solver.step(state, state, model.control())
+            assert state.tip_shape.numpy()[0] == 1.0
+            assert state.fault.numpy()[0] == 0
+            x = state.positions.numpy()
+            chord = np.linalg.norm(x[0] - x[-1])
+            assert chord > 0.9 * 120.0  # a 90 degree bend of the laid path is gone
+    print("first-substep motion (mm), relaxed / at once:", moved[0.5], moved[0.0])
+    assert moved[0.5] < 0.05  # the rest shape moved 1/75 of the way in 1/150 s
+    assert moved[0.0] > 100 * moved[0.5]

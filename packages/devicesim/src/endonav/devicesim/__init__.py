@@ -10,11 +10,13 @@ from endonav.devicesim.devices import (
     device,
 )
 from endonav.devicesim.model import Control, Model, ModelBuilder, State
+from endonav.devicesim.paths import smooth_path
 from endonav.devicesim.solver import (
     CONTROL_DT,
     SolverConfig,
     SolverCosseratDirect,
     centerline_path,
+    relax_envs,
     reset_envs,
 )
 from endonav.devicesim.vessels import TubeSet, build_grid
@@ -22,5 +24,6 @@ from endonav.devicesim.vessels import TubeSet, build_grid
 __all__ = [
     "CATALOGUE", "CONTROL_DT", "GUIDEWIRE_0035", "MP_CATHETER_0441", "Control", "DeviceSpec",
     "Model", "ModelBuilder", "SolverConfig", "SolverCosseratDirect", "State", "TipArc",
-    "TubeSet", "build_grid", "centerline_path", "device", "reset_envs",
+    "TubeSet", "build_grid", "centerline_path", "device", "relax_envs", "reset_envs",
+    "smooth_path",
 ]

@@ -57,6 +57,12 @@ class State:
     inserted_length: wp.array  # float [env * n_devices]
     rotation: wp.array  # float [env * n_devices], rad turned at the proximal end
     fault: wp.array  # int32 [env]: 1 = non-finite or blown up; frozen until reset
+    # float [env * n_devices] in [0, 1]: how much of its tip's rest curvature each rod has;
+    # a reset lays rods straight and sets 0, the solver brings it back to 1
+    # (SolverConfig.shape_relax_time)
+    tip_shape: wp.array = None
+    # quat [env * segments_per_env]: the rest bend a reset laid each joint in (see tip_shape)
+    laid_rest: wp.array = None
     n_envs: int = 0
     vertices_per_env: int = 0
     segments_per_env: int = 0
@@ -73,11 +79,13 @@ class State:
             "inserted_length": wp.to_torch(self.inserted_length).view(e, self.n_devices),
             "rotation": wp.to_torch(self.rotation).view(e, self.n_devices),
             "fault": wp.to_torch(self.fault),
+            "tip_shape": wp.to_torch(self.tip_shape).view(e, self.n_devices),
         }
 
     def assign(self, other: State) -> None:
         for name in ("positions", "velocities", "orientations", "angular_velocities",
-                     "material_coords", "inserted_length", "rotation", "fault"):
+                     "material_coords", "inserted_length", "rotation", "fault", "tip_shape",
+                     "laid_rest"):
             wp.copy(getattr(self, name), getattr(other, name))
 
 
@@ -127,6 +135,8 @@ class Model:
                 inserted_length=wp.zeros(e * nd, dtype=float),
                 rotation=wp.zeros(e * nd, dtype=float),
                 fault=wp.zeros(e, dtype=wp.int32),
+                tip_shape=wp.ones(e * nd, dtype=float),
+                laid_rest=wp.array(np.tile([0.0, 0.0, 0.0, 1.0], (e * ns, 1)), dtype=wp.quat),
                 n_envs=e, vertices_per_env=nv, segments_per_env=ns, n_devices=nd,
             )
         if reset:

@@ -70,6 +70,7 @@ class Params:
     contact_filter: float  # 0..1: how much a touching vertex is held along the wall normal
     coax_inner: int  # device running inside the other (the wire), -1: no coaxial pair
     coax_outer: int  # the device around it (the catheter)
+    shape_rate: float  # 1/s: how fast a reset rod's tip regains its rest curvature
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,9 +242,11 @@ def advance_and_resample(
     q_new: wp.array(dtype=wp.quat),
     w_new: wp.array(dtype=wp.vec3),
     u_new: wp.array(dtype=float),
+    tip_shape: wp.array(dtype=float),
 ):
     """Push/pull and twist the proximal end, then place the N vertices on the new inserted
-    length (densest at the tip), interpolating the current shape along the material."""
+    length (densest at the tip), interpolating the current shape along the material. A rod
+    laid straight by a reset regains its tip's rest curvature at ``params.shape_rate``."""
     rod = wp.tid()
     e = rod / layout.n_devices
     d = rod - e * layout.n_devices
@@ -258,6 +261,7 @@ def advance_and_resample(
     angle = rotation[rod] + rotation_speed[rod] * params.dt
     inserted[rod] = length
     rotation[rod] = angle
+    tip_shape[rod] = wp.min(1.0, tip_shape[rod] + params.shape_rate * params.dt)
     pin = insertion_point[e]
     access = wp.quat_rotate(insertion_frame[e], wp.vec3(0.0, 0.0, 1.0))
 
@@ -439,7 +443,8 @@ class BlockJacobian:
 def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
                    q: wp.array(dtype=wp.quat), u: wp.array(dtype=float), vb: int, sb: int,
                    j: int, n: int, pin_q: wp.quat, inner_inserted: float,
-                   outer_inserted: float):
+                   outer_inserted: float, shape: float, inner_shape: float,
+                   laid: wp.array(dtype=wp.quat)):
     """Violations and Jacobians of block j. The last block bends against the clamp frame at
     the insertion point (a ghost segment outside the patient, of zero length and infinite
     inertia), so that the clamp sits at the proximal vertex itself."""
@@ -464,7 +469,7 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
     m_k = u[vb + j + 1] + 0.5 * l_k
     ei = F64(dev.bending_stiffness[d])
     gj = F64(dev.torsional_stiffness[d])
-    phi = tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j)
+    phi = shape * (tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j))
     if d == params.coax_outer and inner_inserted - (outer_inserted - u[vb + j + 1]) > 0.0:
         # the inner device runs through this joint: one combined rod (SOFA BeamAdapter's
         # InterventionalRadiologyController). Two coincident rods forced onto one centerline
@@ -474,10 +479,18 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
         di = params.coax_inner
         ei_w = F64(dev.bending_stiffness[di])
         shift = inner_inserted - outer_inserted
-        phi_w = tip_turning(dev, di, m_k + shift) - tip_turning(dev, di, wp.max(m_j + shift, 0.0))
+        phi_w = inner_shape * (tip_turning(dev, di, m_k + shift)
+                               - tip_turning(dev, di, wp.max(m_j + shift, 0.0)))
         phi = float((ei * F64(phi) + ei_w * F64(phi_w)) / (ei + ei_w))
         ei = ei + ei_w
     r0 = wp.quatd(wp.quat_from_axis_angle(wp.vec3(1.0, 0.0, 0.0), phi))
+    if shape < 1.0:
+        # after a reset the rod starts at rest in the shape it was laid in and moves to its
+        # own rest shape as ``shape`` goes 0 -> 1 (relax_envs)
+        lr = wp.quatd(laid[sb + j])
+        if wp.dot(lr, r0) < D0:
+            lr = -lr
+        r0 = wp.normalize(F64(1.0 - shape) * lr + F64(shape) * r0)
     r = wp.quat_inverse(qj) * wp.quatd(q_k)
     sgn = D1
     if wp.dot(r, r0) < D0:
@@ -548,6 +561,8 @@ def solve_rods(
     slaved: wp.array(dtype=wp.int32),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
+    tip_shape: wp.array(dtype=float),
+    laid_rest: wp.array(dtype=wp.quat),
     phase: int,
 ):
     """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
@@ -572,11 +587,15 @@ def solve_rods(
     pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
     l_in = float(0.0)
     l_out = float(0.0)
+    shape = tip_shape[rod]
+    inner_shape = float(1.0)
     if params.coax_inner >= 0:
         l_in = inserted[e * layout.n_devices + params.coax_inner]
         l_out = inserted[e * layout.n_devices + params.coax_outer]
+        inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
 
-    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out)
+    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
+                         shape, inner_shape, laid_rest)
     nxt = cur
     g_prev = wp.spatial_matrixd()
     y_prev = wp.spatial_vectord()
@@ -599,7 +618,8 @@ def solve_rods(
                        -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
         u_j = wp.spatial_matrixd()
         if j + 1 < ns:
-            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out)
+            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in,
+                                 l_out, shape, inner_shape, laid_rest)
             ul = (-cur.inv_l * nxt.inv_l) * w_k
             ll = cur.bb * wt_k * wp.transpose(nxt.js)
             lr = cur.bb * wt_k * wp.transpose(nxt.ba)
@@ -633,7 +653,8 @@ def solve_rods(
     lam_s_prev = wp.vec3d()
     inv_l_prev = D0
     for j in range(ns):
-        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out)
+        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                            shape, inner_shape, laid_rest)
         dl = scratch_y[sb + j]
         lam[sb + j] = lam[sb + j] + dl
         dls = top3_d(dl)
@@ -740,12 +761,14 @@ def reset_rods(
     w: wp.array(dtype=wp.vec3),
     u: wp.array(dtype=float),
     fault: wp.array(dtype=wp.int32),
+    tip_shape: wp.array(dtype=float),
 ):
     rod = wp.tid()
     e = rod / layout.n_devices
     d = rod - e * layout.n_devices
     if mask[e] == 0:
         return
+    tip_shape[rod] = 0.0  # laid straight: the rest curvature comes back over the next steps
     n = dev.n_vertices[d]
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
@@ -767,3 +790,34 @@ def reset_rods(
         x[vb + j] = x[vb + j + 1] + (u[vb + j + 1] - u[vb + j]) * d3_of(qk)
     if d == 0:
         fault[e] = 0
+
+
+@wp.kernel
+def capture_laid_rest(
+    layout: Layout,
+    dev: Devices,
+    mask: wp.array(dtype=wp.int32),
+    insertion_frame: wp.array(dtype=wp.quat),
+    rotation: wp.array(dtype=float),
+    q: wp.array(dtype=wp.quat),
+    laid_rest: wp.array(dtype=wp.quat),
+    tip_shape: wp.array(dtype=float),
+):
+    """Take the current shape of every rod of the masked environments as its rest shape
+    (``laid_rest``, the relative rotation of consecutive segments; the last one against the
+    clamp frame) and set ``tip_shape`` to 0, so that the solver moves the rod from it to the
+    device's own rest shape over ``SolverConfig.shape_relax_time``. One thread per rod."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if mask[e] == 0:
+        return
+    n = dev.n_vertices[d]
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
+    for j in range(n - 1):
+        q_k = pin_q
+        if j < n - 2:
+            q_k = q[sb + j + 1]
+        laid_rest[sb + j] = wp.normalize(wp.quat_inverse(q[sb + j]) * q_k)
+    tip_shape[rod] = 0.0

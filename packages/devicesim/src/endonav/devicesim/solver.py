@@ -45,12 +45,16 @@ class SolverConfig:
     # solve (constraint filtering: inverse mass w (I - beta n n^T)); 1.0 made the linearised
     # system blow up at the first contact, 0.9 measured best (README, Wall)
     contact_filter: float = 0.9
+    # s: a rod laid straight by a reset regains its tip's rest curvature linearly over this
+    # time (a straight-laid curved tip springing back in one substep tore segments: README)
+    shape_relax_time: float = 0.5
 
     def __post_init__(self) -> None:
         for key in ("substeps", "iterations"):
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"SolverConfig: {key} must be >= 1")
-        for key in ("damping", "angular_damping", "max_speed", "max_stretch"):
+        for key in ("damping", "angular_damping", "max_speed", "max_stretch",
+                    "shape_relax_time"):
             v = float(getattr(self, key))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"SolverConfig: {key} = {v!r} must be finite and >= 0")
@@ -97,6 +101,8 @@ class SolverCosseratDirect:
                             else (-1, -1))
             p.coax_inner = int(inner)
             p.coax_outer = int(outer)
+            relax = self.config.shape_relax_time
+            p.shape_rate = 1.0e9 if relax <= 0 else 1.0 / relax
             self._params, self._params_dt = p, dt_sub
         return self._params
 
@@ -120,7 +126,7 @@ class SolverCosseratDirect:
                 control.translation_speed, control.rotation_speed, s.fault,
                 s.inserted_length, s.rotation, s.positions, s.velocities, s.orientations,
                 s.angular_velocities, s.material_coords,
-                self._x, self._v, self._q, self._w, self._u])
+                self._x, self._v, self._q, self._w, self._u, s.tip_shape])
             wp.launch(rk.predict, n_vert, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, control.tip_force, self._x, self._v, self._q,
                 self._w, self._u, s.positions, self._x_prev, s.orientations, self._q_prev,
@@ -138,7 +144,7 @@ class SolverCosseratDirect:
                         m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
                         s.material_coords, s.positions, s.orientations, self._lam,
                         self._contact_normal, s.inserted_length, self._slaved, self._g,
-                        self._y, phase])
+                        self._y, s.tip_shape, s.laid_rest, phase])
                     if phase == 1:
                         self._carry_inner(s)  # the catheter moved: carry the wire with it
                 if walled:
@@ -219,7 +225,7 @@ def reset_envs(model: Model, state: State, envs=None, inserted_length=None,
             wp.array(per_rod, dtype=float), model.env_insertion_point,
             model.env_insertion_frame, state.inserted_length, state.rotation, state.positions,
             state.velocities, state.orientations, state.angular_velocities,
-            state.material_coords, state.fault])
+            state.material_coords, state.fault, state.tip_shape])
     if path_points is not None:
         chosen = np.flatnonzero(mask)
         if isinstance(path_points, np.ndarray) and path_points.ndim == 2:
@@ -229,12 +235,42 @@ def reset_envs(model: Model, state: State, envs=None, inserted_length=None,
             if len(paths) != len(chosen):
                 raise ValueError(f"reset_envs: {len(paths)} paths for {len(chosen)} envs")
         _lay_along(model, state, chosen, paths)
+    relax_envs(model, state, mask)
 
 
-def centerline_path(tree, target=None, branch: str | None = None) -> np.ndarray:
+def relax_envs(model: Model, state: State, envs=None) -> None:
+    """Declare the rods of ``envs`` (indices or a boolean/int mask; all if None) at rest in
+    their current shape: the solver then moves each rod's rest shape from this one to the
+    device's own over ``SolverConfig.shape_relax_time`` (default 0.5 s, ~4 control steps).
+    :func:`reset_envs` calls it; call it after writing ``State`` positions and orientations
+    yourself (e.g. devices laid along a path by other code). Without it a rod laid along a
+    curved path springs towards its straight rest shape in the first substep (millimetres in
+    1/150 s) and can tear its distal segments."""
+    e = model.n_envs
+    mask = np.zeros(e, dtype=np.int32)
+    if envs is None:
+        mask[:] = 1
+    else:
+        idx = np.asarray(envs).reshape(-1)
+        if idx.dtype == bool or (idx.size == e and set(np.unique(idx)) <= {0, 1}
+                                 and idx.dtype != np.int64):
+            mask[:] = idx.astype(bool)
+        else:
+            mask[idx.astype(np.int64)] = 1
+    with wp.ScopedDevice(model.device):
+        wp.launch(rk.capture_laid_rest, e * model.n_devices, inputs=[
+            model.layout, model.dev, wp.array(mask, dtype=wp.int32),
+            model.env_insertion_frame, state.rotation, state.orientations, state.laid_rest,
+            state.tip_shape])
+
+
+def centerline_path(tree, target=None, branch: str | None = None,
+                    smooth: float = 3.0) -> np.ndarray:
     """The centerline polyline (k, 3) from the insertion point to ``target`` (a point, snapped
     to the nearest centerline point) or to the end of ``branch``, following the tree from
-    its root: what ``reset_envs(path_points=...)`` lays the devices along."""
+    its root: what ``reset_envs(path_points=...)`` lays the devices along. With ``smooth`` >
+    0 (mm) the corners at branch junctions are rounded inside the lumen
+    (:func:`endonav.devicesim.paths.smooth_path`); 0 gives the raw centerline points."""
     branches = list(tree.branches)
     if branch is None:
         if target is None:
@@ -258,7 +294,15 @@ def centerline_path(tree, target=None, branch: str | None = None) -> np.ndarray:
         pts.append(p)
     path = np.concatenate(pts)
     keep = np.concatenate([[True], np.linalg.norm(np.diff(path, axis=0), axis=1) > 1e-9])
-    return path[keep]
+    path = path[keep]
+    if smooth > 0 and len(path) > 2:
+        from endonav.devicesim.paths import smooth_path
+        from endonav.devicesim.vessels import TubeSet
+
+        has_radii = all(getattr(b, "radii", None) is not None for b in branches)
+        path = smooth_path(path, getattr(tree, "insertion_direction", None), sigma=smooth,
+                           tubes=TubeSet.from_vessel_tree(tree) if has_radii else None)
+    return path
 
 
 def _quat_mul(a, b):
