@@ -1,6 +1,7 @@
 """Fluoroscopy-like pictures of the simulated devices inside a synthetic patient.
 
-    python tools/render_devices.py [--patient 0] [--out docs/img] [--size 4000]
+    python tools/render_devices.py [--patient 0] [--out docs/img] [--size 5000] \
+        [--usd /tmp/branch_entry.usda]
 
 Writes two PNGs (AP view, ``devicesim.fluoro.FluoroRenderer``: the patient's DSA-like
 contrast from ``vessel_builder.render.angiogram``, devices as radiopaque rods of their own
@@ -16,7 +17,8 @@ inside is the darkest part):
 
 Each panel is a crop of one full-patient render (``--size`` pixels on the longer side), so
 the scale is the same everywhere (a 10 mm bar is drawn). Physics: default SolverConfig,
-mu = 0.1, wire + catheter coaxial, CPU.
+mu = 0.1, wire + catheter coaxial, CPU. ``--usd`` also writes the branch-entry run, every
+control step, as a USD episode (``endonav.devicesim.usd_episode``) for usdview.
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def nearest_branch(tree, p, names):
     return min(d, key=d.get)
 
 
-def branch_entry(tree, out, renderer, steps=16, every=5):
+def branch_entry(tree, out, renderer, steps=16, every=5, usd=None):
     from endonav.devicesim import GUIDEWIRE_0035, MP_CATHETER_0441, centerline_path, reset_envs
 
     specs = [GUIDEWIRE_0035, MP_CATHETER_0441]
@@ -108,14 +110,20 @@ def branch_entry(tree, out, renderer, steps=16, every=5):
         solver.step(state, state, control)
     control.translation_speed.assign(np.array([20.0, 0.0], np.float32))
     shots = [(0, devices_of(model, state))]
+    episode = [shots[0][1]]
     fault = None
     for s in range(1, steps + 1):
         solver.step(state, state, control)
         if state.fault.numpy()[0]:
             fault = s
             break
+        episode.append(devices_of(model, state))
         if s % every == 0:
-            shots.append((s, devices_of(model, state)))
+            shots.append((s, episode[-1]))
+    if usd is not None:
+        from endonav.devicesim.usd_episode import write_episode
+
+        print("wrote", write_episode(usd, episode, specs, vasculature=tree, fps=CONTROL_HZ))
     tip_branch = nearest_branch(tree, shots[-1][1][0][0], ("RCCA", "RICA", "RECA"))
     radii = [dv.radius for dv in specs]
     cu, cv = renderer.uv(bif)
@@ -212,8 +220,13 @@ def save_strip(frames, titles, suptitle, path, px):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--patient", type=int, default=0)
-    ap.add_argument("--size", type=int, default=4000, help="full render, longer side (px)")
+    ap.add_argument("--size", type=int, default=5000, help="full render, longer side (px)")
     ap.add_argument("--out", default="docs/img")
+    ap.add_argument(
+        "--usd",
+        default=None,
+        help="also write the branch-entry episode (every step) to this .usda/.usdc",
+    )
     args = ap.parse_args(argv)
     import warp as wp
 
@@ -223,7 +236,7 @@ def main(argv=None):
     tree = synth_patient(args.patient)[0]
     renderer = CropRenderer(tree, "AP", args.size)
     out = Path(args.out)
-    print("branch entry:", branch_entry(tree, out, renderer))
+    print("branch entry:", branch_entry(tree, out, renderer, usd=args.usd))
     print("rotated tip:", rotated_tip(tree, out, renderer))
 
 

@@ -150,7 +150,7 @@ def test_angled_tip_in_a_bend_follows_the_hub_and_friction_adds_lag():
     # mu = 0: the tip points where the hub says once at rest
     assert lag_final[0.0] < 1.0
     # friction: the pointing lag during the turn does not shrink, and grows from 0 to 0.3
-    # (measured 39 / 41 / 48 degrees, the bulk of it is the whip at mu = 0)
+    # (measured 39 / 44 / 48 degrees, the bulk of it is the whip at mu = 0)
     assert lag_during[0.1] >= lag_during[0.0] - 0.5
     assert lag_during[0.3] > lag_during[0.0] + 2.0
     # ... and the tip still ends within 2 degrees of the commanded 360 after settling
