@@ -204,6 +204,34 @@ def overhead(env, act, rate: float, args) -> dict:
             "overhead_fault_rate": rate}
 
 
+def save_trees(trees, path: str) -> None:
+    """The synthetic trees as JSON, for a machine without SciPy (vessel_builder.synth needs
+    it; the tree, its task regions and the augmentation do not)."""
+    data = [{"name": t.name, "nodes": t.nodes.tolist(),
+             "insertion_point": t.insertion_point.tolist(),
+             "insertion_direction": t.insertion_direction.tolist(),
+             "frame": [t.frame.system, list(t.frame.superior), list(t.frame.left),
+                       list(t.frame.anterior)],
+             "branches": [[b.name, str(b.label), b.points.tolist(), b.radii.tolist(),
+                           b.start_node, b.end_node] for b in t.branches]} for t in trees]
+    with open(path, "w") as f:
+        json.dump({"format": "endonav-bench-trees/1", "trees": data}, f)
+
+
+def load_trees(path: str) -> list:
+    from endonav.vessel_builder.tree import Branch, CoordinateFrame, VesselTree
+
+    with open(path) as f:
+        data = json.load(f)
+    if data.get("format") != "endonav-bench-trees/1":
+        raise SystemExit(f"{path}: not a tree file written by --save-trees")
+    return [VesselTree(tuple(Branch(n, lab, np.array(p), np.array(r), int(a), int(b))
+                             for n, lab, p, r, a, b in t["branches"]), np.array(t["nodes"]),
+                       np.array(t["insertion_point"]), np.array(t["insertion_direction"]),
+                       CoordinateFrame(t["frame"][0], *map(tuple, t["frame"][1:])), t["name"])
+            for t in data["trees"]]
+
+
 def table(result: dict) -> str:
     lines = [f"card: {result['card']}, device {result['device']}, {result['date']}, warp "
              f"{result['warp']}, torch {result['torch']}, {result['devices']}, split "
@@ -243,15 +271,38 @@ def main(argv=None):
     ap.add_argument("--fault-rate", type=float, default=None,
                     help="share of envs the stub faults per step (default: the measured "
                          "resets per step / envs, at least 0.01)")
+    ap.add_argument("--trees", default=None, help="patients' trees from --save-trees' JSON")
+    ap.add_argument("--save-trees", default=None, help="write the synthetic trees and stop")
+    ap.add_argument("--torch-threads", type=int, default=None,
+                    help="torch.set_num_threads (1 on a small shared CPU: the env's tensors "
+                         "are small and two threads on two busy cores cost more than they win)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
     wp.init()
-    from endonav.devicesim.env import synthetic_patients
+    if args.torch_threads:
+        torch.set_num_threads(args.torch_threads)
+    from endonav.devicesim.tasks import NavPatient
 
-    patients = synthetic_patients(range(args.patients),
-                                  variants=args.variants if args.split == "train" else 0)
+    variants = args.variants if args.split == "train" else 0
+    if args.trees:  # the same patients as synthetic_patients(range(n), variants)
+        trees = load_trees(args.trees)[:args.patients]
+        patients = [NavPatient.make(f"synth_{s}", t, None, variants, 0)
+                    for s, t in enumerate(trees)]
+    else:
+        from endonav.devicesim.env import synthetic_patients
+
+        patients = synthetic_patients(range(args.patients), variants=variants)
+    if args.save_trees:
+        save_trees([p.tree for p in patients], args.save_trees)
+        print(f"wrote {args.save_trees}")
+        return
     rows = []
+    result = {"device": args.device, "card": card_name(), "devices": args.devices,
+              "split": args.split, "patients": args.patients, "steps": args.steps,
+              "repeats": args.repeats, "warp": wp.config.version, "torch": torch.__version__,
+              "torch_threads": torch.get_num_threads(),
+              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": rows}
     for n in args.envs:
         try:
             rows.append(run(n, args, patients))
@@ -259,10 +310,10 @@ def main(argv=None):
             print(f"{n:6d} envs  failed: {exc}", flush=True)
             rows.append({"envs": n, "error": str(exc)})
             break
-    result = {"device": args.device, "card": card_name(), "devices": args.devices,
-              "split": args.split, "patients": args.patients, "steps": args.steps,
-              "repeats": args.repeats, "warp": wp.config.version, "torch": torch.__version__,
-              "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "rows": rows}
+        finally:
+            if args.out:  # after every row: a run cut short keeps what it measured
+                with open(args.out, "w") as f:
+                    json.dump(result, f, indent=1)
     ok = dict(result, rows=[r for r in rows if "error" not in r])
     print(table(ok))
     for r in ok["rows"]:

@@ -717,12 +717,15 @@ class NavVecEnv(gym.vector.VectorEnv):
             return _null()
         return torch.cuda.stream(wp.stream_to_torch(self._stream))
 
-    def _measure(self) -> torch.Tensor:
-        """Tracked points -> normalised p_t [E, 6]; tip location and pathlength (in place)."""
+    def _measure(self, only_laid: bool = False) -> torch.Tensor:
+        """Tracked points -> normalised p_t [E, 6]; tip location and pathlength (in place).
+        ``only_laid``: the pathlength kernel skips all but the envs the last _begin started
+        (the others' tips have not moved since the step's first measurement)."""
         pts = points_along(self._pos[:, self._wire], self._mat[:, self._wire])
         self._tip.copy_(pts[:, 0])
         self.tables.launch(self._wp_tip, self._wp[0], self._wp[1], self._wp[2], self._wp_T,
-                           *self._wp_out, stream=self._stream)
+                           *self._wp_out, stream=self._stream,
+                           mask=self._lay_inputs[0] if only_laid else None)
         return self.fluoro(pts, self._env_vasc.long())
 
     def _in_entry(self) -> torch.Tensor:
@@ -967,7 +970,7 @@ class NavVecEnv(gym.vector.VectorEnv):
                                       if not k.startswith("final") and not k.startswith("_")}
                 info["_final_info"] = done.clone()
                 self._begin(done)
-                p_new = self._measure()
+                p_new = self._measure(only_laid=True)
                 self._first_observation(done, p_new)
                 fresh = observation(self._p_prev, self._p_prev, self._goal, self._a_prev)
                 obs = torch.where(done.unsqueeze(1), fresh, obs)

@@ -162,8 +162,13 @@ def locate_and_measure(
     out_s: wp.array(dtype=float),
     out_radius: wp.array(dtype=float),
     out_pathlength: wp.array(dtype=float),
+    mask: wp.array(dtype=wp.int32),  # [env] with use_mask: 0 = leave this env's outputs
+    use_mask: int,
 ):
     e = wp.tid()
+    if use_mask != 0:
+        if mask[e] == 0:
+            return
     g = env_graph[e]
     p = points[e]
     best = float(1.0e30)
@@ -244,11 +249,19 @@ class PathLengthTables:
         return row
 
     def launch(self, points, env_graph, target_branch, target_s, target_node_distance,
-               out_branch, out_s, out_radius, out_pathlength, stream=None) -> None:
-        """Locate every environment's point and measure its pathlength (all Warp arrays)."""
+               out_branch, out_s, out_radius, out_pathlength, stream=None,
+               mask=None) -> None:
+        """Locate every environment's point and measure its pathlength (all Warp arrays);
+        with ``mask`` (int32 [env]) only the environments where it is nonzero."""
+        if mask is None:
+            if getattr(self, "_no_mask", None) is None:
+                self._no_mask = wp.zeros(1, dtype=wp.int32, device=self.device)
+            mask, use = self._no_mask, 0
+        else:
+            use = 1
         wp.launch(locate_and_measure, dim=points.shape[0], device=self.device, stream=stream,
                   inputs=[points, env_graph, self.seg_start, self.seg_count, self.p0, self.p1,
                           self.r0, self.r1, self.seg_branch, self.seg_s0, self.branch_length,
                           self.branch_start, self.branch_end, target_branch, target_s,
                           target_node_distance, out_branch, out_s, out_radius,
-                          out_pathlength])
+                          out_pathlength, mask, use])
