@@ -128,6 +128,9 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                     sl = model.device_slice(d)
                     strain = np.linalg.norm(np.diff(x[e, sl], axis=0), axis=1) / np.diff(
                         u[e, sl])
+                    if not np.any(np.isfinite(strain)):
+                        why.append(f"{dv.name}: non-finite")
+                        continue
                     why.append(f"{dv.name}: max stretch {np.nanmax(strain):.2f} at segment "
                                f"{int(np.nanargmax(strain))}")
                 print(f"step {step}: fault in env {e} ({names[env_vasc[e]]}) inserted "

@@ -3,12 +3,17 @@
     python tools/bench/sim_throughput.py --device cuda:0 --envs 1 64 1024 4096 16384 \
         --out bench.json [--devices wire|wire+catheter] [--kernels]
 
-Every environment holds a synthetic patient (vessel_builder.synth, one of --patients seeds) and
-a 0.035" guidewire (and the MP catheter) pushed in at 40 mm/s while turning at 90 deg/s. One
-control step is 1/7.5 s with all substeps, rod solves and contacts. Reported: control steps per
-second summed over environments, GPU memory per environment, the fraction of environments
-flagged faulty at the end (a faulty environment is frozen, so a high fraction makes the number
-meaningless), and with --kernels the time per kernel (Warp's timing, one step).
+Every environment holds one of ``--patients`` synthetic patients (vessel_builder.synth) and
+starts the way the navigation environment and the soak start an episode: the devices laid
+along the centerline path to a random point (the wire over 40-90% of the path, the catheter
+10 mm behind it; a pool of ``--pool`` such starts is laid once and copied to all
+environments). Each environment then gets a fixed random action (translation uniform in
+[-40, 40] mm/s, rotation in [-180, 180] deg/s per device). One control step is 1/7.5 s with
+all substeps (SolverConfig defaults unless given), rod solves and contacts; on a GPU the
+whole step is one CUDA graph. Reported: control steps per second summed over environments,
+GPU memory per environment, the fraction of environments flagged faulty at the end (a faulty
+environment is frozen and costs less, so a high fraction flatters the number), and with
+--kernels the time per kernel (Warp's CUDA timing, one step).
 """
 
 from __future__ import annotations
@@ -31,7 +36,10 @@ def card_name() -> str:
         return platform.processor() or platform.machine()
 
 
-def build(n_envs, device, devices, patients, substeps, iterations):
+def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0):
+    import sys
+    from pathlib import Path
+
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -39,30 +47,59 @@ def build(n_envs, device, devices, patients, substeps, iterations):
         SolverConfig,
         SolverCosseratDirect,
         TubeSet,
+        relax_envs,
+        reset_envs,
     )
     from endonav.vessel_builder.synth import synth_patient
 
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from sim_soak import random_start
+
     devs = [GUIDEWIRE_0035] if devices == "wire" else [GUIDEWIRE_0035, MP_CATHETER_0441]
-    b = ModelBuilder(devs, initial_inserted=[20.0, 15.0][: len(devs)])
-    ids = [b.add_vasculature(TubeSet.from_vessel_tree(synth_patient(s)[0])) for s in patients]
-    b.add_envs([ids[i % len(ids)] for i in range(n_envs)])
-    model = b.finalize(device)
-    solver = SolverCosseratDirect(model, SolverConfig(substeps=substeps, iterations=iterations))
+    nd = len(devs)
+    trees = [synth_patient(s)[0] for s in patients]
+    tubes = [TubeSet.from_vessel_tree(t) for t in trees]
+    rng = np.random.default_rng(seed)
+    pool = min(pool, n_envs)
+    starts = [random_start(trees[k % len(trees)], rng, nd) for k in range(pool)]
+
+    def make(n):
+        b = ModelBuilder(devs)
+        ids = [b.add_vasculature(t) for t in tubes]
+        b.add_envs([ids[(e % pool) % len(ids)] for e in range(n)])
+        return b.finalize(device)
+
+    # lay the pool once (NumPy, per environment), then copy it to every environment
+    small = make(pool)
+    ss = small.state()
+    for k, (path, lengths) in enumerate(starts):
+        reset_envs(small, ss, envs=[k], inserted_length=lengths, path_points=path)
+    model = make(n_envs)
     state = model.state()
+    reps = -(-n_envs // pool)
+    for name in ("positions", "orientations", "material_coords", "inserted_length",
+                 "rotation"):
+        a = getattr(ss, name).numpy()
+        per = a.shape[0] // pool
+        tiled = np.tile(a.reshape(pool, per, *a.shape[1:]), (reps,) + (1,) * (a.ndim))
+        getattr(state, name).assign(tiled[:n_envs].reshape(n_envs * per, *a.shape[1:]))
+    relax_envs(model, state)
+    solver = SolverCosseratDirect(model, SolverConfig(
+        **{k: v for k, v in (("substeps", substeps), ("iterations", iterations)) if v}))
     control = model.control()
-    speeds = np.tile(np.array([40.0, 35.0][: len(devs)], np.float32), n_envs)
-    control.translation_speed.assign(speeds)
-    control.rotation_speed.assign(np.full(n_envs * len(devs), np.pi / 2, np.float32))
+    control.translation_speed.assign(rng.uniform(-40.0, 40.0, n_envs * nd).astype(np.float32))
+    control.rotation_speed.assign(np.radians(rng.uniform(-180.0, 180.0, n_envs * nd))
+                                  .astype(np.float32))
     return model, solver, state, control
 
 
-def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels):
+def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64):
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
         free0 = wp.get_mempool_used_mem_current(dev) if wp.is_mempool_enabled(dev) else 0
     model, solver, state, control = build(n_envs, device, devices, patients, substeps,
-                                          iterations)
+                                          iterations, pool)
     graph = None
     if dev.is_cuda:
         graph = solver.capture_graph(state, control)
@@ -103,8 +140,9 @@ def main(argv=None):
     ap.add_argument("--devices", choices=["wire", "wire+catheter"], default="wire+catheter")
     ap.add_argument("--patients", type=int, default=4, help="synthetic patient seeds 0..n-1")
     ap.add_argument("--steps", type=int, default=30)
-    ap.add_argument("--substeps", type=int, default=10)
-    ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument("--substeps", type=int, default=None, help="default: SolverConfig's")
+    ap.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
+    ap.add_argument("--pool", type=int, default=64, help="distinct episode starts")
     ap.add_argument("--kernels", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
@@ -112,16 +150,20 @@ def main(argv=None):
     wp.init()
     rows = []
     for n in args.envs:
-        steps = args.steps or 30  # 20 -> 180 mm inserted: the wire stays in the body tree
-        row = run(n, args.device, args.devices, list(range(args.patients)), steps,
-                  args.substeps, args.iterations, args.kernels and n == max(args.envs))
+        row = run(n, args.device, args.devices, list(range(args.patients)), args.steps,
+                  args.substeps, args.iterations, args.kernels and n == max(args.envs),
+                  args.pool)
         rows.append(row)
         print(f"{n:6d} envs  {row['control_steps_per_s']:12.1f} control steps/s  "
               f"faulty {row['faulty_fraction']:.3f}"
               + (f"  {row['gpu_bytes_per_env'] / 1024:.1f} KiB/env"
                  if "gpu_bytes_per_env" in row else ""), flush=True)
+    from endonav.devicesim import SolverConfig
+
+    cfg = SolverConfig()
     result = {"device": args.device, "card": card_name(), "devices": args.devices,
-              "substeps": args.substeps, "iterations": args.iterations,
+              "substeps": args.substeps or cfg.substeps,
+              "iterations": args.iterations or cfg.iterations,
               "warp": wp.config.version, "date": time.strftime("%Y-%m-%d"), "rows": rows}
     if args.out:
         with open(args.out, "w") as f:
