@@ -39,7 +39,7 @@ from pathlib import Path
 T0 = time.time()
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = "train10_reduced"
-STEP_MENU = (768, 1536, 3072, 6144, 12288)
+STEP_MENU = (384, 768, 1536, 3072, 6144, 12288)
 
 
 def log(msg: str, out: Path | None = None) -> None:
@@ -196,38 +196,33 @@ def node_seconds(parts: dict, steps: int, tr: dict, eval_steps: int, build_s: fl
 
 
 # --- the pyramid --------------------------------------------------------------------------------
-def run_pyramid(exp, root: Path, args, out: Path, sampler) -> dict:
+def open_executor(args, out: Path, on_result):
+    """The Ray executor (k nodes sharing the GPU) if Ray starts, else the local one."""
     from endonav.pef.executors import LocalExecutor, RayExecutor
+
+    if args.executor == "ray":
+        try:
+            import torch
+
+            gpus = 1 if torch.cuda.is_available() else 0
+            ex = RayExecutor(num_cpus=os.cpu_count(), num_gpus=gpus,
+                             gpus_per_node=1.0 / args.parallel if gpus else 0,
+                             cpus_per_node=1 if gpus else os.cpu_count() / args.parallel,
+                             on_result=on_result,
+                             init_kwargs={"object_store_memory": 1024 ** 3})
+            return ex, "ray", args.parallel
+        except Exception as err:  # noqa: BLE001 - any failure to start Ray: run locally
+            log(f"Ray did not start ({type(err).__name__}: {err}); local executor", out)
+    return LocalExecutor(on_result=on_result), "local", 1
+
+
+def run_pyramid(exp, root: Path, ex, executor_name: str, k: int, out: Path, sampler,
+                finished: dict, clock: list) -> dict:
     from endonav.pef.runner import RunError, run_nodes, unique_nodes
 
-    finished: dict[str, float] = {}
-    t_start = time.time()
     nodes = {n.hash: n for n in unique_nodes(exp)}
-
-    def on_result(r):
-        finished[r.hash] = time.time() - t_start
-        n = nodes.get(r.hash)
-        s = r.summary or {}
-        log(f"  {'ok' if r.ok else 'FAILED'} L{n.layer if n else '?'} {n.label if n else r.hash} "
-            f"at {finished[r.hash]:.1f} s"
-            + (f": SR {s.get('best_sr', 0):.0f}%, {s.get('wall_s', 0):.1f} s" if r.ok else
-               f": {(r.error or '').strip().splitlines()[-1:]}"), out)
-
-    executor_name = args.executor
-    if executor_name == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            log("ray is not importable: the local executor runs the pyramid", out)
-            executor_name = "local"
-    k = args.parallel if executor_name == "ray" else 1
-    if executor_name == "ray":
-        ex = RayExecutor(num_cpus=os.cpu_count(), num_gpus=1, gpus_per_node=1.0 / k,
-                         cpus_per_node=1, on_result=on_result,
-                         init_kwargs={"object_store_memory": 1024 ** 3})
-    else:
-        ex = LocalExecutor(on_result=on_result)
-    t_start = time.time()
+    clock[0] = time.time()
+    t_start = clock[0]
     error = None
     try:
         res = run_nodes(exp, root, executor=ex, device="auto", torch_threads=1,
@@ -246,6 +241,19 @@ def run_pyramid(exp, root: Path, args, out: Path, sampler) -> dict:
             "error": error, "layer_finished_at_s": {str(k_): v for k_, v in
                                                    sorted(layer_done.items())},
             "gpu": sampler.window(t_start, t_start + wall) if sampler else None}
+
+
+def pyramid_seconds(parts: dict, steps: int, tr: dict, eval_steps: int, k_eff: float,
+                    eval_tasks: int = 5, patients: int = 10) -> float:
+    """The pyramid's expected wall time: 50 base nodes k_eff at a time, then one round of
+    the 5 specialists and the generalist (each builds its environments over 10 patients),
+    then the final evaluation (per task: one test env over the patients, to the limit)."""
+    trn = dict(tr, eval_interval=steps)
+    build = parts["env_build_s"]
+    base = node_seconds(parts, steps, trn, eval_steps, build)
+    upper = node_seconds(parts, steps, trn, eval_steps, build * patients)
+    final = eval_tasks * (build * patients + eval_steps * (parts["env_step_s"] + parts["act_s"]))
+    return 50 * base / k_eff + 2 * upper + final
 
 
 def summarize(exp, root: Path, out: Path) -> dict:
@@ -278,7 +286,10 @@ def main(argv=None) -> int:
     ap.add_argument("--fit", type=float, default=None,
                     help="pick the per-node step budget so the pyramid should take this many s")
     ap.add_argument("--steps", type=int, default=None, help="per-node step budget override")
-    ap.add_argument("--scaling-workers", type=int, nargs="+", default=[1, 2, 4])
+    ap.add_argument("--scaling-workers", type=int, nargs="+", default=[1, 4, 2])
+    ap.add_argument("--scaling-nodes", type=int, default=8, help="base nodes per setting")
+    ap.add_argument("--scaling-reserve", type=float, default=120.0,
+                    help="seconds --fit leaves for the scaling phase")
     ap.add_argument("--skip", nargs="*", default=[], help="phases to skip")
     ap.add_argument("--summarize", action="store_true", help="only write summary.json")
     ap.add_argument("--smoke", action="store_true",
@@ -329,34 +340,72 @@ def main(argv=None) -> int:
     save()
     try:
         if "probe" not in args.skip:
-            state["probe"] = probe(exp, args, out)
+            try:
+                state["probe"] = probe(exp, args, out)
+            except Exception:
+                import dataclasses
+
+                from endonav.agents.config import TDMPC2Config
+
+                if "cuda_graph" not in {f.name for f in dataclasses.fields(TDMPC2Config)}:
+                    raise
+                log(f"probe failed, again without CUDA graphs: {traceback.format_exc(limit=4)}",
+                    out)
+                overrides.setdefault("agents", {}).setdefault("tdmpc2", {})["cuda_graph"] = False
+                exp = load_experiment(CONFIG, overrides)
+                state["probe"] = probe(exp, args, out)
             save()
+        finished: dict[str, float] = {}
+        clock = [time.time()]
+        plan = {n.hash: n for n in exp.plan()}
+
+        def on_result(r):
+            finished[r.hash] = time.time() - clock[0]
+            n = plan.get(r.hash)
+            sm = r.summary or {}
+            log(f"  {'ok' if r.ok else 'FAILED'} L{n.layer if n else '?'} "
+                f"{n.label if n else r.hash} at {finished[r.hash]:.1f} s"
+                + (f": SR {sm.get('best_sr', 0):.0f}%, {sm.get('wall_s', 0):.1f} s" if r.ok
+                   else f": {(r.error or '').strip().splitlines()[-1:]}"), out)
+
+        ex, ex_name, k = open_executor(args, out, on_result)
+        state["executor"] = {"name": ex_name, "parallel": k}
         if args.fit and "probe" in state and not args.steps and not args.smoke:
             tr = exp.plan()[0].spec["training"]
             parts = state["probe"]["reduced"]
-            build = parts["env_build_s"]
             eval_steps = int(exp.env_kwargs.get("eval_steps", 100))
-            k_eff = max(1.0, args.parallel / 2) if args.executor == "ray" else 1.0
+            k_eff = max(1.0, k / 2)
+            target = min(args.fit, args.budget - (time.time() - T0) - args.scaling_reserve - 20)
             best = STEP_MENU[0]
-            for s in STEP_MENU:
-                trn = dict(tr, eval_interval=s)
-                est = node_seconds(parts, s, trn, eval_steps, build) * (50 / k_eff + 1.5)
-                log(f"fit: {s} steps/node -> about {est:.0f} s for the pyramid", out)
-                if est <= args.fit:
-                    best = s
+            for st in STEP_MENU:
+                est = pyramid_seconds(parts, st, tr, eval_steps, k_eff)
+                log(f"fit: {st} steps/node -> about {est:.0f} s (target {target:.0f} s)", out)
+                if est <= target:
+                    best = st
             overrides.setdefault("training", {}).update(steps=best, eval_interval=best)
+            seed = int(exp.plan()[0].spec["agent"]["config"].get("seed_steps") or 0)
+            if seed > best // 2:  # leave half of a node's budget to the policy
+                overrides.setdefault("agents", {}).setdefault("tdmpc2", {})["seed_steps"] = (
+                    best // 2)
             exp = load_experiment(CONFIG, overrides)
-            state["fit"] = {"steps": best, "target_s": args.fit}
+            plan.clear()
+            plan.update({n.hash: n for n in exp.plan()})
+            state["fit"] = {"steps": best, "target_s": target, "k_eff": k_eff}
             log(f"fit: {best} env steps per node", out)
-            save()
-        (out / "config_used.json").write_text(json.dumps(
-            {"config": CONFIG, "overrides": overrides, "training": exp.plan()[0].spec["training"],
-             "env": [exp.env_factory, exp.env_kwargs],
-             "agent": exp.plan()[0].spec["agent"]}, indent=1))
+        state["config_used"] = {
+            "config": CONFIG, "overrides": overrides,
+            "training": exp.plan()[0].spec["training"], "env": [exp.env_factory, exp.env_kwargs],
+            "agent": exp.plan()[0].spec["agent"]}
+        save()
         if "pyramid" not in args.skip:
-            log(f"pyramid: {len(exp.plan())} nodes, executor {args.executor}", out)
-            state["pyramid"] = run_pyramid(exp, root, args, out, sampler)
+            log(f"pyramid: {len(exp.plan())} nodes, executor {ex_name} x{k}", out)
+            state["pyramid"] = run_pyramid(exp, root, ex, ex_name, k, out, sampler, finished,
+                                           clock)
+            log(f"pyramid: {state['pyramid']['wall_s']:.1f} s, error: "
+                f"{state['pyramid']['error']}", out)
             save()
+        else:
+            ex.close()
         if "evaluate" not in args.skip and not (state.get("pyramid") or {}).get("error"):
             from endonav.pef.report import build_report
             from endonav.pef.runner import evaluate, load_evaluations
@@ -370,8 +419,10 @@ def main(argv=None) -> int:
         left = args.budget - (time.time() - T0)
         if "scaling" not in args.skip and left > 60:
             log(f"scaling: {left:.0f} s left", out)
-            cmd = ["--config", CONFIG, "--vasculatures", "1" if args.smoke else "2", "--workers",
-                   *map(str, args.scaling_workers), "--local", "--threads", "1",
+            workers = args.scaling_workers if state["executor"]["name"] == "ray" else []
+            cmd = ["--config", CONFIG, "--vasculatures", "1" if args.smoke else "2",
+                   "--max-nodes", str(args.scaling_nodes), "--workers", *map(str, workers),
+                   "--local", "--threads", "1",
                    "--deadline", str(left - 10), "--root", "/tmp/pef-scaling",
                    "--reference-root", str(root), "--out", str(out / "scaling.json"),
                    "--gpu-log", str(out / "scaling_gpu.csv")]

@@ -162,10 +162,16 @@ def subset(raw: dict, vasculatures: int | None, tasks: int | None) -> dict:
     return raw
 
 
-def base_jobs(exp, root: Path, device: str, threads: int) -> list[dict]:
-    from endonav.pef.runner import job_for, unique_nodes
+def base_nodes(exp, max_nodes: int | None = None) -> list:
+    from endonav.pef.runner import unique_nodes
 
-    return [job_for(exp, n, root, device, threads) for n in unique_nodes(exp) if n.layer == 0]
+    return [n for n in unique_nodes(exp) if n.layer == 0][:max_nodes]
+
+
+def base_jobs(exp, root: Path, device: str, threads: int, max_nodes: int | None = None):
+    from endonav.pef.runner import job_for
+
+    return [job_for(exp, n, root, device, threads) for n in base_nodes(exp, max_nodes)]
 
 
 def run_setting(exp, root: Path, executor_name: str, k: int, args, sampler) -> dict:
@@ -196,7 +202,7 @@ def run_setting(exp, root: Path, executor_name: str, k: int, args, sampler) -> d
     try:
         t_start[0] = time.time()
         if args.scope == "base":
-            jobs = base_jobs(exp, root, device, args.threads)
+            jobs = base_jobs(exp, root, device, args.threads, args.max_nodes)
             results = (ex.run(jobs) if executor_name == "local" else ex.run_graph(jobs, {}))
             failed = {r.hash: r.error for r in results if not r.ok}
         else:
@@ -209,7 +215,7 @@ def run_setting(exp, root: Path, executor_name: str, k: int, args, sampler) -> d
         wall = time.time() - t_start[0]
     finally:
         ex.close()
-    nodes = [n for n in unique_nodes(exp) if args.scope == "pyramid" or n.layer == 0]
+    nodes = unique_nodes(exp) if args.scope == "pyramid" else base_nodes(exp, args.max_nodes)
     per_node, digests = {}, {}
     for n in nodes:
         d = root / "nodes" / n.hash
@@ -262,8 +268,10 @@ def main(argv=None) -> int:
     ap.add_argument("--tasks", type=int, help="keep the first N tasks (changes every hash)")
     ap.add_argument("--overrides", help="a JSON file of config overrides (merged in first)")
     ap.add_argument("--steps", type=int, help="override [training] steps (and eval_interval)")
-    ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
-    ap.add_argument("--local", action="store_true", help="also run the local executor")
+    ap.add_argument("--workers", type=int, nargs="*", default=[1, 2],
+                    help="Ray settings, run in this order (the 1-worker one is the reference)")
+    ap.add_argument("--max-nodes", type=int, help="base scope: only the first N base nodes")
+    ap.add_argument("--local", action="store_true", help="also run the local executor (last)")
     ap.add_argument("--gpu", action="store_true", help="nodes on cuda, 1/k GPU each")
     ap.add_argument("--num-cpus", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--threads", type=int, default=1, help="torch threads per node")
@@ -302,7 +310,7 @@ def main(argv=None) -> int:
     gpu_log = args.gpu_log or (str(Path(args.out).with_suffix(".gpu.csv")) if args.out
                                else str(base / "gpu.csv"))
     sampler = GpuSampler(gpu_log) if args.gpu else None
-    settings = ([("local", 1)] if args.local else []) + [("ray", k) for k in args.workers]
+    settings = [("ray", k) for k in args.workers] + ([("local", 1)] if args.local else [])
     rows: list[dict] = []
     est = None  # seconds a 1-worker setting took: later settings are estimated from it
     for name, k in settings:
@@ -316,7 +324,7 @@ def main(argv=None) -> int:
         print(f"running {name} with {k} node(s) at a time -> {root}", flush=True)
         r = run_setting(exp, root, name, k, args, sampler)
         rows.append(r)
-        if est is None:
+        if est is None or (name == "ray" and k == 1):
             est = r["wall_s"] * k
         print(f"  wall {r['wall_s']:.1f} s, {r['nodes']} nodes, failed {len(r['failed'])}",
               flush=True)
