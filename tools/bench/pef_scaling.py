@@ -191,7 +191,7 @@ def run_setting(exp, root: Path, executor_name: str, k: int, args, sampler) -> d
     else:
         kw = {"object_store_memory": 256 * 1024 * 1024}
         if args.gpu:
-            ex = RayExecutor(num_cpus=args.num_cpus, num_gpus=1, gpus_per_node=1.0 / k,
+            ex = RayExecutor(num_cpus=args.num_cpus, num_gpus=args.num_gpus, gpus_per_node=1.0 / k,
                              cpus_per_node=1, on_result=on_result, init_kwargs=kw)
         else:
             ex = RayExecutor(num_cpus=args.num_cpus, num_gpus=0, gpus_per_node=0,
@@ -274,6 +274,8 @@ def main(argv=None) -> int:
     ap.add_argument("--local", action="store_true", help="also run the local executor (last)")
     ap.add_argument("--gpu", action="store_true", help="nodes on cuda, 1/k GPU each")
     ap.add_argument("--num-cpus", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--num-gpus", type=int, default=1,
+                    help="GPUs Ray may use (--gpu): k nodes per GPU run on all of them")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per node")
     ap.add_argument("--scope", choices=("base", "pyramid"), default="base")
     ap.add_argument("--deadline", type=float, default=None,
