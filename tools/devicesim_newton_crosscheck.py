@@ -20,7 +20,8 @@ units (mm, g, s): in SI, finalize's inertia validation raises the capsules' iner
 (~6e-12 kg m^2) to 1e-6 and the rod barely moves in seconds. The discrete chain of rigid
 links with springs EI / h has its own exact tip deflection, F h^3 n (n + 1) (2n + 1) / (6 EI),
 printed alongside. Not included: a tip torque (devicesim has no torque input; in Newton a
-tip torque on this rod spun it chaotically with these settings, not understood).
+constant tip torque on ``body_f`` twisted this rod without stopping, not understood; see
+docs/devicesim/validation_extras.md).
 """
 
 from __future__ import annotations
