@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import io
 import json
 import pstats
@@ -173,6 +174,9 @@ def run(n, args, patients):
         print(f"{n:6d} envs  env overhead {row['overhead_ms_per_step']:.2f} ms/step (physics "
               f"stubbed, {rate:.3f} of the envs faulting per step)", flush=True)
     del env
+    gc.collect()
+    if torch.cuda.is_available():
+        torch.cuda.empty_cache()
     return row
 
 

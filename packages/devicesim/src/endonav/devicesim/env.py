@@ -57,6 +57,7 @@ inspection only.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -453,7 +454,7 @@ class EpisodeTables:
         t_radius = np.zeros(n_t, np.float32)
         t_graph = np.zeros(n_t, np.int64)
         self.graph_of = np.zeros(n_rows, np.int64)
-        self.env = env
+        self.env = weakref.proxy(env)  # no reference cycle: the env's memory goes with it
         for ci, c in enumerate(cfgs):
             pat = env.patients[c["patient"]]
             region = pat.regions[c["task"]]
