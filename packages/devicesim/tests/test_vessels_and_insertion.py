@@ -239,3 +239,34 @@ def test_a_rod_laid_along_a_bend_starts_at_rest_and_relaxes_to_its_own_shape():
     print("first-substep motion (mm), relaxed / at once:", moved[0.5], moved[0.0])
     assert moved[0.5] < 0.05  # the rest shape moved 1/75 of the way in 1/150 s
     assert moved[0.0] > 100 * moved[0.5]
+
+
+@pytest.mark.parametrize("mu", [0.0, 0.1])
+def test_angled_tip_turning_in_a_narrow_bent_tube_stays_in_the_lumen(mu):
+    """A 1.5 mm tube (an ICA is 2-2.5 mm) with a 90 degree bend of centreline radius 15 mm:
+    the wire (45 degree tip) laid 70 mm along it rests 10 control steps, then turns at 180
+    deg/s for 20. No vertex goes more than 0.2 mm beyond its radius (measured 0.16; with
+    contact planes taken only once per point per substep it went 2.3 mm out, unflagged)."""
+    rc, r = 15.0, 1.5
+    pts = [[x, 0.0, 0.0] for x in np.arange(0.0, 40.0, 1.0)]
+    pts += [[40.0 + rc * np.sin(a), rc - rc * np.cos(a), 0.0]
+            for a in np.linspace(0.0, np.pi / 2, 23)]
+    pts += [[40.0 + rc, y, 0.0] for y in np.arange(rc + 1.0, rc + 90.0, 1.0)]
+    pts = np.array(pts)
+    tube = TubeSet.from_polyline(pts, np.full(len(pts), r))
+    b = ModelBuilder([GUIDEWIRE_0035], friction=mu)
+    b.add_envs([b.add_vasculature(tube)])
+    model = b.finalize("cpu")
+    state, control = model.state(), model.control()
+    reset_envs(model, state, inserted_length=[70.0], path_points=pts)
+    solver = SolverCosseratDirect(model)
+    worst = 0.0
+    for k in range(30):
+        if k == 10:
+            control.rotation_speed.assign(np.array([np.pi], np.float32))
+        solver.step(state, state, control)
+        x = state.positions.numpy()
+        worst = max(worst, float((tube.signed_distance(x) + GUIDEWIRE_0035.radius).max()))
+    assert state.fault.numpy()[0] == 0
+    assert worst < 0.2
+    assert abs(state.rotation.numpy()[0] - 20 * np.pi * (1 / 7.5)) < 1e-3

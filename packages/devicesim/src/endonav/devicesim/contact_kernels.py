@@ -18,6 +18,9 @@ from endonav.devicesim.rod_kernels import Devices, Layout
 DEEP_INSIDE = -1
 CONTACT_SKIN = wp.constant(0.02)  # mm: a vertex this close to the wall counts as touching
 CONTACT_RANGE = wp.constant(1.0)  # mm: points this close at a substep start get a contact plane
+# mm: a plane that says a point is this much farther inside than the wall really is has gone
+# stale (the point slid along a tightly curved wall) and is replaced
+STALE_PLANE = wp.constant(0.1)
 
 
 @wp.struct
@@ -125,11 +128,16 @@ def find_contacts(
     fixed plane per point per substep means a point in the crease where two tubes meet does
     not flip between their normals from one iteration to the next (it did, and jammed).
 
-    With ``refresh`` = 1 (after every rod solve of the substep) only points that have no plane
-    yet are looked at, from their current positions: a quasi-static rod can move millimetres
-    in one substep (a catheter tip laid straight springs to its 40 degree curve: 5.8 mm in
-    1/150 s) and would otherwise cross a wall it was more than ``CONTACT_RANGE`` from at the
-    substep's start (it did: 1.3 mm outside, then a fault). Planes once set stay fixed."""
+    With ``refresh`` = 1 (after every rod solve of the substep) the points are looked at again
+    from their current positions: a point that has no plane yet gets one, and a plane that
+    has gone stale -- it puts the point ``STALE_PLANE`` farther inside than the wall really is,
+    because the point slid along a tightly curved wall -- is replaced (in a 1.5 mm tube the
+    angled tip left the lumen by 2.3 mm while turning with the first-plane-only rule; 0.16
+    mm with this one; 0.05 mm staleness gave 0.08 mm but twice the soak's faults). Otherwise:
+    a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
+    springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
+    was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
+    a fault). A plane is otherwise kept."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     g = walls.env_vasculature[e]
@@ -153,22 +161,27 @@ def find_contacts(
     radius = dev.radius[d]
     p = x_start[tid]
     if i < n - 1:
-        if not has_vertex_plane:
-            hit = wall_distance(walls, g, p, radius)
-            if hit[3] + radius > -CONTACT_RANGE:
+        hit = wall_distance(walls, g, p, radius)
+        if hit[3] + radius > -CONTACT_RANGE:
+            pv = vertex_plane[tid]
+            if not has_vertex_plane or (
+                    hit[3] + radius > wp.dot(wp.vec3(pv[0], pv[1], pv[2]), p) - pv[3]
+                    + STALE_PLANE):
                 nrm = wp.vec3(hit[0], hit[1], hit[2])
                 vertex_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
                                             wp.dot(nrm, p) - hit[3] - radius)
                 if hit[3] + radius > -CONTACT_SKIN and refresh == 0:
                     contact_normal[tid] = nrm
-        if has_segment_plane:
-            return
         mid = 0.5 * (p + x_start[tid + 1])
         hit = wall_distance(walls, g, mid, radius)
         if hit[3] + radius > -CONTACT_RANGE:
-            nrm = wp.vec3(hit[0], hit[1], hit[2])
-            segment_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
-                                         wp.dot(nrm, mid) - hit[3] - radius)
+            ps = segment_plane[tid]
+            if not has_segment_plane or (
+                    hit[3] + radius > wp.dot(wp.vec3(ps[0], ps[1], ps[2]), mid) - ps[3]
+                    + STALE_PLANE):
+                nrm = wp.vec3(hit[0], hit[1], hit[2])
+                segment_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
+                                             wp.dot(nrm, mid) - hit[3] - radius)
 
 
 @wp.kernel
