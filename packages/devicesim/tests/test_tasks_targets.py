@@ -93,3 +93,24 @@ def test_schedule_covers_every_task_with_test_targets(patients):
     plan = ev.schedule(4)
     assert [ep.task for ep in plan] == [t for t in TASKS for _ in range(4)]
     assert plan == ev.schedule(4)
+
+
+def test_episode_bits_are_the_same_in_python_numpy_and_torch():
+    """The env draws on the device with torch what EpisodeSampler.episode draws on the host."""
+    import torch
+
+    from endonav.devicesim.tasks import episode_bits
+
+    env = np.arange(300, dtype=np.int64)
+    counter = (env * 7) % 11
+    for seed in (0, 5, -3, 2**40 + 7):
+        a = episode_bits(np.int64(seed), env, counter, 1)
+        b = episode_bits(torch.full((300,), seed, dtype=torch.int64), torch.as_tensor(env),
+                         torch.as_tensor(counter), 1).numpy()
+        c = [episode_bits(seed, int(x), int(y), 1) for x, y in zip(env, counter, strict=True)]
+        assert np.array_equal(a, b) and a.tolist() == c
+        assert a.min() >= 0 and a.max() < 2**32
+        # roughly uniform: each fifth of [0, 2**32) gets 60 +- 25 of 300 draws
+        assert np.all(np.abs(np.bincount((a * 5) >> 32, minlength=5) - 60) < 25)
+    # different draws of one episode differ
+    assert episode_bits(0, 1, 2, 0) != episode_bits(0, 1, 2, 1)
