@@ -36,6 +36,9 @@ def card_name() -> str:
         return platform.processor() or platform.machine()
 
 
+_PATIENTS: dict = {}
+
+
 def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0):
     import sys
     from pathlib import Path
@@ -57,8 +60,11 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
 
     devs = [GUIDEWIRE_0035] if devices == "wire" else [GUIDEWIRE_0035, MP_CATHETER_0441]
     nd = len(devs)
-    trees = [synth_patient(s)[0] for s in patients]
-    tubes = [TubeSet.from_vessel_tree(t) for t in trees]
+    key = tuple(patients)
+    if key not in _PATIENTS:  # built once per run of the script
+        trees = [synth_patient(s)[0] for s in patients]
+        _PATIENTS[key] = (trees, [TubeSet.from_vessel_tree(t) for t in trees])
+    trees, tubes = _PATIENTS[key]
     rng = np.random.default_rng(seed)
     pool = min(pool, n_envs)
     starts = [random_start(trees[k % len(trees)], rng, nd) for k in range(pool)]
