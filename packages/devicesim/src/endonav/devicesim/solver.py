@@ -195,22 +195,10 @@ def reset_envs(model: Model, state: State, envs=None, inserted_length=None,
     the lumen (e.g. ``centerline_path(tree, target)``), or a list of one per reset env --
     every device is laid along it to its inserted length ("pre-insert both devices along the
     centerline path to point P"); the path must be at least as long as the longest
-    insertion. The tips start straight along the path and relax to their rest shape in the
-    first steps."""
+    insertion. Either way the laid shape is the rods' rest shape at first; they relax to their
+    own over ``SolverConfig.shape_relax_time`` (:func:`relax_envs`)."""
     e = model.n_envs
-    mask = np.zeros(e, dtype=np.int32)
-    if envs is None:
-        mask[:] = 1
-    else:
-        idx = np.asarray(envs).reshape(-1)
-        if idx.dtype == bool:
-            if idx.shape != (e,):
-                raise ValueError(f"reset_envs: boolean mask must have {e} entries")
-            mask[idx] = 1
-        else:
-            if np.any((idx < 0) | (idx >= e)):
-                raise ValueError(f"reset_envs: environment index out of range 0..{e - 1}")
-            mask[idx.astype(np.int64)] = 1
+    mask = _env_mask(model, envs, "reset_envs")
     lengths = model.initial_inserted if inserted_length is None else np.asarray(
         inserted_length, dtype=np.float64)
     lengths = np.broadcast_to(lengths, (model.n_devices,))
@@ -235,11 +223,30 @@ def reset_envs(model: Model, state: State, envs=None, inserted_length=None,
             if len(paths) != len(chosen):
                 raise ValueError(f"reset_envs: {len(paths)} paths for {len(chosen)} envs")
         _lay_along(model, state, chosen, paths)
-    relax_envs(model, state, mask)
+    relax_envs(model, state, mask.astype(bool))
+
+
+def _env_mask(model: Model, envs, who: str) -> np.ndarray:
+    """int32 [n_envs] mask from None (all), a boolean mask or environment indices."""
+    e = model.n_envs
+    mask = np.zeros(e, dtype=np.int32)
+    if envs is None:
+        mask[:] = 1
+        return mask
+    idx = np.asarray(envs).reshape(-1)
+    if idx.dtype == bool:
+        if idx.shape != (e,):
+            raise ValueError(f"{who}: boolean mask must have {e} entries")
+        mask[idx] = 1
+    else:
+        if np.any((idx < 0) | (idx >= e)):
+            raise ValueError(f"{who}: environment index out of range 0..{e - 1}")
+        mask[idx.astype(np.int64)] = 1
+    return mask
 
 
 def relax_envs(model: Model, state: State, envs=None) -> None:
-    """Declare the rods of ``envs`` (indices or a boolean/int mask; all if None) at rest in
+    """Declare the rods of ``envs`` (indices or a boolean mask; all if None) at rest in
     their current shape: the solver then moves each rod's rest shape from this one to the
     device's own over ``SolverConfig.shape_relax_time`` (default 0.5 s, ~4 control steps).
     :func:`reset_envs` calls it; call it after writing ``State`` positions and orientations
@@ -247,16 +254,7 @@ def relax_envs(model: Model, state: State, envs=None) -> None:
     curved path springs towards its straight rest shape in the first substep (millimetres in
     1/150 s) and can tear its distal segments."""
     e = model.n_envs
-    mask = np.zeros(e, dtype=np.int32)
-    if envs is None:
-        mask[:] = 1
-    else:
-        idx = np.asarray(envs).reshape(-1)
-        if idx.dtype == bool or (idx.size == e and set(np.unique(idx)) <= {0, 1}
-                                 and idx.dtype != np.int64):
-            mask[:] = idx.astype(bool)
-        else:
-            mask[idx.astype(np.int64)] = 1
+    mask = _env_mask(model, envs, "relax_envs")
     with wp.ScopedDevice(model.device):
         wp.launch(rk.capture_laid_rest, e * model.n_devices, inputs=[
             model.layout, model.dev, wp.array(mask, dtype=wp.int32),
