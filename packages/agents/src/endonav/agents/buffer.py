@@ -237,7 +237,10 @@ class ReplayBuffer:
         else:
             raise ValueError(f"no sequence of {horizon} transitions within one episode found")
         C, dev = self.capacity, self.device
-        i = torch.from_numpy(idx).to(dev, non_blocking=True)
+        i = torch.from_numpy(idx)
+        if dev.type == "cuda":  # from pinned memory the copy is asynchronous (no stream sync)
+            i = i.pin_memory()
+        i = i.to(dev, non_blocking=True)
         d = self.data
         hl = torch.zeros(batch_size, dtype=torch.long, device=dev)
         if history > 0:  # count preceding observations of the same episode still stored

@@ -7,10 +7,10 @@ scaled Q with a small entropy bonus, then the EMA step.
 
 On a GPU (`cfg.cuda_graph`, the default) the whole update is one CUDA graph: the sampled batch is
 copied into static input buffers, and forward, both backward passes, gradient clipping, both
-Adam steps (`capturable=True`) and the EMA step replay with a single launch; the losses come back
-as device tensors. Each MPPI plan shape (number of environments, horizon, eval mode) is captured
-the same way. The graphs run the same code as the eager path (`_update`, `_plan_body`); on the
-CPU that code simply runs eagerly."""
+fused Adam steps (`capturable=True`) and the EMA step replay with a single launch; the losses
+come back as device tensors. Each MPPI plan shape (number of environments, horizon, eval mode) is
+captured the same way. The graphs run the same code as the eager path (`_update`, `_plan_body`);
+on the CPU that code simply runs eagerly."""
 
 from __future__ import annotations
 
@@ -85,7 +85,7 @@ class _PlanGraph:
 
     def __init__(self, inputs: tuple):
         self.inputs = tuple(None if x is None else x.clone() for x in inputs)
-        self.graph: torch.cuda.CUDAGraph | None = None
+        self.graph: torch.cuda.CUDAGraph | None | bool = None  # False: capture failed
         self.outputs: tuple | None = None
 
 
@@ -105,7 +105,9 @@ class TDMPC2:
         self.episode_length = episode_length
         self.discount = discount_for(episode_length, cfg)
         self.model = WorldModel(cfg, obs_dim, action_dim).to(self.device)
+        # on a GPU: one fused Adam kernel per step, its state on the device (graph-capturable)
         capturable = self.device.type == "cuda"
+        fused = True if capturable else None
         self.optim = torch.optim.Adam(
             [
                 {"params": self.model.encoder_parameters(), "lr": cfg.lr * cfg.enc_lr_scale},
@@ -113,9 +115,10 @@ class TDMPC2:
             ],
             lr=cfg.lr,
             capturable=capturable,
+            fused=fused,
         )
         self.pi_optim = torch.optim.Adam(
-            self.model._pi.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable
+            self.model._pi.parameters(), lr=cfg.lr, eps=1e-5, capturable=capturable, fused=fused
         )
         self.scale = RunningScale(cfg.tau).to(self.device)
         self.model.eval()
@@ -200,10 +203,19 @@ class TDMPC2:
         for dst, src in zip(entry.inputs, inputs, strict=True):
             if dst is not None:
                 dst.copy_(src)
+        if entry.graph is False:  # capture failed for this shape: eager
+            return self._plan_body(entry.inputs, eval_mode, H)
         if entry.graph is None:
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph):
-                entry.outputs = self._plan_body(entry.inputs, eval_mode, H)
+            try:
+                with torch.cuda.graph(graph):
+                    entry.outputs = self._plan_body(entry.inputs, eval_mode, H)
+            except Exception as err:
+                entry.graph = False
+                self.graph_error = f"plan {key}: {type(err).__name__}: {err}"
+                warnings.warn(f"MPPI plan not graphed, running eagerly: {err}", stacklevel=3)
+                torch.cuda.synchronize(self.device)
+                return self._plan_body(entry.inputs, eval_mode, H)
             entry.graph = graph
         entry.graph.replay()
         return tuple(o.clone() for o in entry.outputs)
@@ -276,20 +288,31 @@ class TDMPC2:
         return torch.stack([out[k].float() for k in LOSS_KEYS])
 
     def _capture_update(self) -> bool:
-        graph = torch.cuda.CUDAGraph()
-        try:
-            with torch.cuda.graph(graph):
-                self._graph_out = self._graph_body()
-        except Exception as err:  # fall back to eager updates for good, and say so
-            self.use_graph = False
-            self.graph_error = f"{type(err).__name__}: {err}"
-            warnings.warn(f"TD-MPC2 update not graphed, running eagerly: {err}", stacklevel=3)
-            self.optim.zero_grad(set_to_none=True)
-            self.pi_optim.zero_grad(set_to_none=True)
-            self._graph_out = None
-            return False
-        self._graph = graph
-        return True
+        """Capture `_graph_body`; if that fails with cuDNN's LSTM, once more with the native
+        LSTM kernels; if that fails too, fall back to eager updates for good (and say why)."""
+        attempts = [False, True] if self.model._embedder is not None else [False]
+        errors = []
+        for no_cudnn in attempts:
+            graph = torch.cuda.CUDAGraph()
+            try:
+                with torch.backends.cudnn.flags(enabled=not no_cudnn), torch.cuda.graph(graph):
+                    self._graph_out = self._graph_body()
+            except Exception as err:
+                errors.append(
+                    f"{'native' if no_cudnn else 'cuDNN'} LSTM: {type(err).__name__}: {err}"
+                )
+                self.optim.zero_grad(set_to_none=True)
+                self.pi_optim.zero_grad(set_to_none=True)
+                self._graph_out = None
+                torch.cuda.synchronize(self.device)
+                continue
+            self._graph = graph
+            self.graph_error = "; ".join(errors) or None  # (what the first attempt said)
+            return True
+        self.use_graph = False
+        self.graph_error = "; ".join(errors)
+        warnings.warn(f"TD-MPC2 update not graphed, running eagerly: {errors}", stacklevel=3)
+        return False
 
     def reset_graphs(self) -> None:
         """Forget the captured graphs (they hold the optimisers' state tensors by address)."""
@@ -379,7 +402,7 @@ class TDMPC2:
         cuda = self.device.type == "cuda"
         for opt in (self.optim, self.pi_optim):  # a checkpoint may come from the other device
             for g in opt.param_groups:
-                g["capturable"] = cuda
+                g["capturable"], g["fused"], g["foreach"] = cuda, (True if cuda else None), None
             for p, st in opt.state.items():
                 if torch.is_tensor(st.get("step")):
                     st["step"] = st["step"].to(p.device if cuda else "cpu", torch.float32)
