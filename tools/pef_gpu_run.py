@@ -173,7 +173,7 @@ def probe(exp, args, out: Path) -> dict:
     # the paper's agent on the same environment (train10_test0's agent table)
     paper_exp = load_experiment("train10_test0")
     paper = paper_exp.agent_for(paper_exp.methods[0])["config"]
-    for ne in (1, 32) if res["cuda"] else ():  # the 5M model is too slow for a CPU check
+    for ne in args.paper_envs if res["cuda"] else ():  # the 5M model is too slow for a CPU check
         try:
             res[f"paper_{ne}"] = time_loop_parts(exp, base, ne, device, agent_table=paper, reps=5)
             log(f"probe paper model, {ne} env(s): {json.dumps(res[f'paper_{ne}'])}", out)
@@ -288,6 +288,9 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="per-node step budget override")
     ap.add_argument("--scaling-workers", type=int, nargs="+", default=[1, 4, 2])
     ap.add_argument("--scaling-nodes", type=int, default=8, help="base nodes per setting")
+    ap.add_argument("--scaling-local", type=int, default=1, help="0: no local setting")
+    ap.add_argument("--paper-envs", type=int, nargs="*", default=[1, 32],
+                    help="environment counts of the paper-model probe")
     ap.add_argument("--scaling-reserve", type=float, default=120.0,
                     help="seconds --fit leaves for the scaling phase")
     ap.add_argument("--skip", nargs="*", default=[], help="phases to skip")
@@ -422,7 +425,7 @@ def main(argv=None) -> int:
             workers = args.scaling_workers if state["executor"]["name"] == "ray" else []
             cmd = ["--config", CONFIG, "--vasculatures", "1" if args.smoke else "2",
                    "--max-nodes", str(args.scaling_nodes), "--workers", *map(str, workers),
-                   "--local", "--threads", "1",
+                   *(["--local"] if args.scaling_local else []), "--threads", "1",
                    "--deadline", str(left - 10), "--root", "/tmp/pef-scaling",
                    "--reference-root", str(root), "--out", str(out / "scaling.json"),
                    "--gpu-log", str(out / "scaling_gpu.csv")]
