@@ -75,3 +75,39 @@ def test_batched_kernel_equals_reference_on_two_graphs():
     for i in range(n):
         ref = graphs[env_graph[i]].pathlength(points[i:i + 1], target_b[i], target_s[i])[0]
         assert abs(out[3][i].item() - ref) < 1e-3 * max(1.0, ref), (i, out[3][i].item(), ref)
+
+
+def test_a_point_in_the_parent_under_a_side_branch_ostium_is_located_in_the_parent():
+    """A 10 mm aorta (split at z = 50) with a 3 mm side branch leaving at right angles: the
+    branch's first 10 mm run inside the aorta. A point in the aorta 8 mm off its axis, right
+    under the ostium, is deeper in the branch's tube (-3) than in the aorta's (-2); it must be
+    located in the aorta, at z = 50, not 8 mm along the side branch."""
+    z = np.linspace(0.0, 50.0, 11)
+    low = np.stack([np.zeros(11), np.zeros(11), z], 1)
+    high = low + [0.0, 0.0, 50.0]
+    side = np.stack([np.zeros(11), np.linspace(0.0, 30.0, 11), np.full(11, 50.0)], 1)
+    nodes = np.array([[0, 0, 0], [0, 0, 50], [0, 0, 100], [0, 30, 50]], float)
+    br = (Branch("aorta_low", "aorta", low, np.full(11, 10.0), 0, 1),
+          Branch("aorta_high", "aorta", high, np.full(11, 10.0), 1, 2),
+          Branch("side", "other", side, np.full(11, 3.0), 1, 3))
+    g = CenterlineGraph.from_tree(VesselTree(br, nodes, nodes[0], [0, 0, 1], name="T"))
+    b, s, _ = g.locate(np.array([[0.0, 8.0, 50.0], [0.0, 20.0, 50.0]]))
+    assert g.branch_names[b[0]] in ("aorta_low", "aorta_high")
+    assert np.isclose(s[0], 50.0 if g.branch_names[b[0]] == "aorta_low" else 0.0, atol=1e-6)
+    # 20 mm out, past the aortic wall (10 mm), the point is in the side branch
+    assert g.branch_names[b[1]] == "side" and np.isclose(s[1], 20.0)
+    # the kernel agrees with the reference
+    tables = PathLengthTables([g], "cpu")
+    pts = wp.array(np.array([[0.0, 8.0, 50.0]], np.float32), dtype=wp.vec3, device="cpu")
+    one = wp.zeros(1, dtype=wp.int32, device="cpu")
+    tb = wp.array([g.branch_index("side")], dtype=wp.int32, device="cpu")
+    ts = wp.array([10.0], dtype=float, device="cpu")
+    tt = wp.array(tables.target_row(0, g.branch_index("side"), 10.0)[None], dtype=float,
+                  device="cpu")
+    ob, os_, orad, opl = (wp.zeros(1, dtype=wp.int32, device="cpu"),
+                          wp.zeros(1, dtype=float, device="cpu"),
+                          wp.zeros(1, dtype=float, device="cpu"),
+                          wp.zeros(1, dtype=float, device="cpu"))
+    tables.launch(pts, one, tb, ts, tt, ob, os_, orad, opl)
+    assert g.branch_names[int(ob.numpy()[0])] == g.branch_names[b[0]]
+    assert np.isclose(opl.numpy()[0], 10.0, atol=1e-4)  # from the node, 10 mm up the branch

@@ -68,7 +68,8 @@ class CenterlineGraph:
                     if not np.isfinite(dist[src, nb]):
                         dist[src, nb] = dist[src, n] + ell
                         stack.append(nb)
-        return cls(seg["p0"], seg["p1"], seg["r0"], seg["r1"], seg["branch"].astype(np.int64),
+        r0, r1 = _hide_inside_hosts(seg, start, end)
+        return cls(seg["p0"], seg["p1"], r0, r1, seg["branch"].astype(np.int64),
                    seg["s0"], names, length, start, end, dist)
 
     @property
@@ -206,6 +207,51 @@ def locate_and_measure(
         via_start = s + target_node_distance[e, branch_start[b]]
         via_end = branch_length[b] - s + target_node_distance[e, branch_end[b]]
         out_pathlength[e] = wp.min(via_start, via_end)
+
+
+HIDDEN_RADIUS = -1.0e3  # a hidden segment's radius: its "depth" never wins the location
+HOST_RATIO = 1.5  # a branch leaving a vessel this much wider is a side branch of it
+
+
+def _hide_inside_hosts(seg, start, end):
+    """Radii for locating. A side branch's first segments can lie wholly inside the lumen of
+    the much wider vessel it leaves (an LSA of radius 4 starts on the axis of an aorta of
+    radius 10.5: its first 9 mm are inside the aorta), and the deepest-tube rule then put a tip
+    lying in the aorta under the ostium "in the LSA, 9 mm along it", a 9 mm jump of the
+    pathlength (and of the reward) for no motion. Segments of a branch whose both ends are
+    inside a host -- the parent or a sibling leaving the same node, at least ``HOST_RATIO``
+    times wider there -- get ``HIDDEN_RADIUS`` so they never win; arc lengths are unchanged.
+    Continuations of similar width (aorta -> arch) are not hidden."""
+    r0 = np.array(seg["r0"], dtype=np.float64)
+    r1 = np.array(seg["r1"], dtype=np.float64)
+    sb = np.asarray(seg["branch"], dtype=np.int64)
+    p0, p1 = np.asarray(seg["p0"], np.float64), np.asarray(seg["p1"], np.float64)
+    rad_start, rad_end = {}, {}
+    for k in np.unique(sb):
+        ks = np.flatnonzero(sb == k)
+        rad_start[int(k)], rad_end[int(k)] = r0[ks[0]], r1[ks[-1]]
+
+    def depth(points, ks):
+        a, d = p0[ks][None], (p1[ks] - p0[ks])[None]
+        t = np.clip(((points[:, None] - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12),
+                    0.0, 1.0)
+        r = r0[ks][None] + t * (r1[ks] - r0[ks])[None]
+        return (np.linalg.norm(points[:, None] - (a + t[..., None] * d), axis=-1) - r).min(1)
+
+    out0, out1 = r0.copy(), r1.copy()
+    for b in rad_start:
+        mine = np.flatnonzero(sb == b)
+        width = HOST_RATIO * rad_start[b]
+        hosts = [h for h in rad_start if h != b and (
+            (end[h] == start[b] and rad_end[h] >= width)
+            or (start[h] == start[b] and rad_start[h] >= width))]
+        hs = np.flatnonzero(np.isin(sb, hosts))
+        if len(hs) == 0:
+            continue
+        inside = (depth(p0[mine], hs) < 0.0) & (depth(p1[mine], hs) < 0.0)
+        out0[mine[inside]] = HIDDEN_RADIUS
+        out1[mine[inside]] = HIDDEN_RADIUS
+    return out0, out1
 
 
 class PathLengthTables:
