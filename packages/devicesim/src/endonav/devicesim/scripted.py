@@ -6,10 +6,15 @@ location). Its rule, per step:
 
 - tip on the way (a branch of the chain, not past the target): push the wire (and let the
   catheter follow ``catheter_gap_mm`` behind); within ``approach_mm`` of the branch's end,
-  where the chain turns into a side branch, push slower while turning the wire (searching the
-  orientation whose angled tip catches the ostium);
-- tip in a wrong branch, or past the target: pull back while turning, so the next attempt at
-  the bifurcation comes with another orientation.
+  where the chain turns into a side branch, push slower and *aim* the angled tip: turn the
+  wire so that the tip's bend direction (the distal segment's direction less its component
+  along the shaft 6 mm behind) points at the centreline point ``aim_mm`` into the next branch
+  of the chain (rotation speed proportional to the signed angle about the shaft);
+- tip in a wrong branch, or past the target: pull back while turning until the tip is on the
+  way again, then ``retract_steps`` more steps, so the next attempt starts proximal of the
+  bifurcation. (Without aiming and the extra pull-back, A2L / A2R episodes spent all 450 steps
+  going aorta -> left subclavian -> aorta: in the arch the wire hugs the outer curve, where
+  the LSA leaves first.)
 
 It shows what the simulator allows (a subtask it cannot solve is suspicious: physics or task)
 and gives a reference success rate per subtask; it is not a controller for the real robot.
@@ -39,10 +44,13 @@ class ScriptedPolicy:
 
     def __init__(self, push: float = 0.8, slow: float = 0.35, pull: float = -0.6,
                  turn: float = 0.5, approach_mm: float = 15.0,
-                 catheter_gap_mm: float = 10.0) -> None:
+                 catheter_gap_mm: float = 10.0, aim: bool = True, aim_mm: float = 10.0,
+                 retract_steps: int = 4) -> None:
         self.push, self.slow, self.pull, self.turn = push, slow, pull, turn
         self.approach_mm, self.catheter_gap_mm = approach_mm, catheter_gap_mm
+        self.aim, self.aim_mm, self.retract_steps = bool(aim), float(aim_mm), int(retract_steps)
         self._plan_env: NavVecEnv | None = None
+        self._retract: torch.Tensor | None = None  # per env: extra pull-back steps left
 
     def _plan(self, env: NavVecEnv) -> None:
         """Per target branch (global index over the env's vasculatures): which global branches
@@ -52,6 +60,9 @@ class ScriptedPolicy:
         n_b = int(env.tables.branch_offset[-1])
         on_path = np.zeros((n_b, n_b), bool)
         turn_at_end = np.zeros((n_b, n_b), bool)
+        aim_point = np.zeros((n_b, n_b, 3), np.float32)
+        avoid_point = np.zeros((n_b, n_b, 3), np.float32)
+        has_avoid = np.zeros((n_b, n_b), bool)
         for g, graph in enumerate(env.graphs):
             off = int(env.tables.branch_offset[g])
             parents = {int(x): i for i, x in enumerate(graph.branch_end)}
@@ -64,9 +75,20 @@ class ScriptedPolicy:
                     if k > 0:  # the chain goes on into chain[k - 1] at this branch's end
                         siblings = np.sum(graph.branch_start == graph.branch_end[bi])
                         turn_at_end[off + b, off + bi] = siblings > 1
+                        aim_point[off + b, off + bi] = _point_on(graph, chain[k - 1],
+                                                                 self.aim_mm)
+                        others = [c for c in np.flatnonzero(
+                            graph.branch_start == graph.branch_end[bi]) if c != chain[k - 1]]
+                        if others:
+                            avoid_point[off + b, off + bi] = np.mean(
+                                [_point_on(graph, c, self.aim_mm) for c in others], axis=0)
+                            has_avoid[off + b, off + bi] = True
         dev = env.torch_device
         self._on_path = torch.as_tensor(on_path, device=dev)
         self._turn_at_end = torch.as_tensor(turn_at_end, device=dev)
+        self._aim_point = torch.as_tensor(aim_point, device=dev)
+        self._avoid_point = torch.as_tensor(avoid_point, device=dev)
+        self._has_avoid = torch.as_tensor(has_avoid, device=dev)
         self._branch_length = torch.as_tensor(np.concatenate(
             [g.branch_length for g in env.graphs]), dtype=torch.float32, device=dev)
         self._plan_env = env
@@ -80,9 +102,21 @@ class ScriptedPolicy:
         on = self._on_path[tb, b]
         past = (b == tb) & (s > env._target_s + 2.0)
         near_turn = self._turn_at_end[tb, b] & (self._branch_length[b] - s < self.approach_mm)
-        forward = on & ~past
+        wrong = ~(on & ~past)
+        if self._retract is None or self._retract.shape[0] != env.num_envs:
+            self._retract = torch.zeros(env.num_envs, dtype=torch.int64, device=env.torch_device)
+        r = torch.where(env._steps == 0, 0, self._retract)  # a new episode starts fresh
+        # in a wrong branch: arm the extra pull-back; back on the way: count it down
+        r = torch.where(wrong, self.retract_steps, (r - 1).clamp_min(0))
+        self._retract = r
+        forward = ~wrong & (r == 0)
+        search = torch.full_like(s, self.turn)
+        if self.aim:
+            search = self._aim_turn(env, self._aim_point[tb, b], self._avoid_point[tb, b],
+                                    self._has_avoid[tb, b])
         wire_t = torch.where(forward, torch.where(near_turn, self.slow, self.push), self.pull)
-        wire_r = torch.where(forward & ~near_turn, 0.0, self.turn)
+        wire_r = torch.where(forward, torch.where(near_turn, search, 0.0),
+                             torch.full_like(s, self.turn))
         a = torch.zeros((env.num_envs, 4), device=env.torch_device)
         a[:, 0] = wire_t
         a[:, 1] = wire_r
@@ -91,3 +125,37 @@ class ScriptedPolicy:
             a[:, 2] = torch.where(gap > self.catheter_gap_mm, wire_t.clamp_min(0.0) + 0.2,
                                   torch.minimum(wire_t, torch.zeros_like(wire_t)))
         return a
+
+    def _aim_turn(self, env: NavVecEnv, aim: torch.Tensor, avoid: torch.Tensor,
+                  has_avoid: torch.Tensor) -> torch.Tensor:
+        """Rotation action in [-1, 1] turning the angled tip's bend towards ``aim`` [E, 3] and
+        away from ``avoid`` (the sibling branches' points, where ``has_avoid``): directions
+        taken normal to the shaft, unit length, then added."""
+        x = env._pos[:, env._wire]
+        u = env._mat[:, env._wire]
+        k = torch.searchsorted(u.contiguous(), torch.full_like(u[:, :1], 6.0)).clamp(
+            1, u.shape[1] - 2)[:, 0]
+        rows = torch.arange(x.shape[0], device=x.device)
+        t_tip = torch.nn.functional.normalize(x[:, 0] - x[:, 1], dim=1)
+        t_shaft = torch.nn.functional.normalize(x[rows, k] - x[rows, k + 1], dim=1)
+        bend = t_tip - (t_tip * t_shaft).sum(1, keepdim=True) * t_shaft
+        def lateral(p):
+            w = p - x[:, 0]
+            return torch.nn.functional.normalize(
+                w - (w * t_shaft).sum(1, keepdim=True) * t_shaft, dim=1)
+
+        want = lateral(aim) - has_avoid[:, None].to(x.dtype) * lateral(avoid)
+        ang = torch.atan2((t_shaft * torch.cross(bend, want, dim=1)).sum(1),
+                          (bend * want).sum(1))
+        return (ang / (0.5 * torch.pi)).clamp(-1.0, 1.0)
+
+
+def _point_on(graph, branch: int, s: float) -> np.ndarray:
+    """The centreline point ``s`` mm along ``branch`` of a CenterlineGraph (clamped)."""
+    segs = np.flatnonzero(graph.seg_branch == branch)
+    lens = np.linalg.norm(graph.p1[segs] - graph.p0[segs], axis=1)
+    s = float(np.clip(s, 0.0, lens.sum()))
+    i = int(np.clip(np.searchsorted(graph.seg_s0[segs] + lens, s), 0, len(segs) - 1))
+    j = segs[i]
+    t = (s - graph.seg_s0[j]) / max(lens[i], 1e-12)
+    return graph.p0[j] + np.clip(t, 0.0, 1.0) * (graph.p1[j] - graph.p0[j])
