@@ -205,6 +205,10 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="tiny settings (a CPU smoke test)")
     p.add_argument("--compile", action="store_true", help="also torch.compile inside the graph")
     p.add_argument("--skip-eager", action="store_true", help="only the graphed variants")
+    p.add_argument("--variants", default="", help="comma list: only these update variants")
+    p.add_argument(
+        "--sections", default="check,updates,mppi,loop", help="comma list of sections to run"
+    )
     args = p.parse_args()
     device = torch.device(args.device)
     start = time.perf_counter()
@@ -242,12 +246,14 @@ def main() -> None:
     buf = synthetic_buffer(20_000, device)
     eager, graph = {"cuda_graph": False}, {"cuda_graph": True}
 
+    sections = set(args.sections.split(","))
     torch.set_float32_matmul_precision("highest")
-    try:
-        res["sections"]["graph_check"] = graph_check(base, buf, device)
-    except Exception as err:  # report and carry on with the rest
-        res["sections"]["graph_check"] = f"failed: {type(err).__name__}: {str(err)[:500]}"
-    save()
+    if "check" in sections:
+        try:
+            res["sections"]["graph_check"] = graph_check(base, buf, device)
+        except Exception as err:  # report and carry on with the rest
+            res["sections"]["graph_check"] = f"failed: {type(err).__name__}: {str(err)[:500]}"
+        save()
 
     ups = res["sections"].setdefault("updates", {})
     variants = [
@@ -259,10 +265,11 @@ def main() -> None:
     ]
     if args.compile:
         variants.append(("compile_graph_tf32_lstm", {**graph, "compile": True}, "high"))
-    for name, change, precision in variants:
-        if args.skip_eager and not change["cuda_graph"]:
+    only = set(filter(None, args.variants.split(",")))
+    for name, change, precision in variants if "updates" in sections else []:
+        if (args.skip_eager and not change["cuda_graph"]) or (only and name not in only):
             continue
-        if left() < 120:  # leave time for MPPI and the loop
+        if left() < (120 if "mppi" in sections else 10):  # leave time for MPPI and the loop
             ups[name] = "skipped (time budget)"
             continue
         torch.set_float32_matmul_precision(precision)
@@ -275,7 +282,7 @@ def main() -> None:
         save()
     torch.set_float32_matmul_precision("high")
     mp = res["sections"].setdefault("mppi_tf32", {})
-    for mode, change in (("graph", graph), ("eager", eager)):
+    for mode, change in (("graph", graph), ("eager", eager)) if "mppi" in sections else []:
         if args.skip_eager and mode == "eager":
             continue
         for n in (1, 64, 1024):
@@ -289,7 +296,8 @@ def main() -> None:
                 mp[f"{mode}_{n}"] = f"failed: {type(err).__name__}: {str(err)[:500]}"
             save()
     loop = res["sections"].setdefault("training_loop_tf32", {})
-    for mode, change, steps in (("graph", graph, loop_steps[1]), ("eager", eager, loop_steps[0])):
+    runs = (("graph", graph, loop_steps[1]), ("eager", eager, loop_steps[0]))
+    for mode, change, steps in runs if "loop" in sections else []:
         if args.skip_eager and mode == "eager":
             continue
         if left() < 20:
