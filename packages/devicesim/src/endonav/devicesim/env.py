@@ -87,6 +87,7 @@ from endonav.devicesim.tasks import (
     TargetSet,
     build_target_set,
     episode_bits,
+    episode_key,
 )
 
 # paper, "Testbed": action bounds
@@ -794,11 +795,13 @@ class NavVecEnv(gym.vector.VectorEnv):
         k = self._counter
         seed = self._env_seed
         ci = (e + k * self.num_envs) % tb.n_configurations
-        u = episode_bits(seed, e, k, 0).to(torch.float64) / 2.0**32
-        ti = (episode_bits(seed, e, k, 1) * tb.c_n_targets[ci]) >> 32
+        key = episode_key(seed, e, k)
+        u = episode_bits(seed, e, k, 0, key).to(torch.float64) / 2.0**32
+        ti = (episode_bits(seed, e, k, 1, key) * tb.c_n_targets[ci]) >> 32
         nv = tb.c_n_var[ci]
         if self.sampler.augment:
-            v = torch.where(nv > 1, 1 + ((episode_bits(seed, e, k, 2) * (nv - 1)) >> 32), 0)
+            bits = episode_bits(seed, e, k, 2, key)
+            v = torch.where(nv > 1, 1 + ((bits * (nv - 1)) >> 32), 0)
         else:
             v = torch.zeros_like(ci)
         srow = tb.c_start_base[ci] + v

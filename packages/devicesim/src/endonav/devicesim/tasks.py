@@ -68,16 +68,25 @@ def _mix32(x):
     return x ^ (x >> 16)
 
 
-def episode_bits(seed, env, counter, draw: int):
-    """32 random bits (an integer in [0, 2**32)) for draw ``draw`` of sub-environment ``env``'s
-    ``counter``-th episode under ``seed``: :func:`_mix32` chained over the 32-bit words of the
-    key. Elementwise on Python ints, NumPy int64 arrays and torch int64 tensors (any device)
-    with identical results, so host and device draw the same episodes."""
-    h = _mix32((int(draw) + 0x9E3779B9) & _M32)
+def episode_key(seed, env, counter):
+    """32-bit hash of ``(seed, env, counter)``: :func:`_mix32` chained over the key's 32-bit
+    words. Elementwise on Python ints, NumPy int64 arrays and torch int64 tensors (any
+    device) with identical results."""
+    h = 0x9E3779B9
     for word in (counter & _M32, (counter >> 32) & _M32, env & _M32, seed & _M32,
                  (seed >> 32) & _M32):
         h = _mix32(h ^ word)
     return h
+
+
+def episode_bits(seed, env, counter, draw: int, key=None):
+    """32 random bits (an integer in [0, 2**32)) for draw ``draw`` of sub-environment ``env``'s
+    ``counter``-th episode under ``seed``: ``_mix32(key ^ _mix32(draw + c))`` with ``key`` =
+    :func:`episode_key` (pass it to reuse it over several draws). Same types and guarantee as
+    :func:`episode_key`, so host and device draw the same episodes."""
+    if key is None:
+        key = episode_key(seed, env, counter)
+    return _mix32(key ^ _mix32((int(draw) + 0x7F4A7C15) & _M32))
 
 
 @dataclass(frozen=True)
@@ -287,7 +296,8 @@ class EpisodeSampler:
         seed = self.seed if seed is None else int(seed)
         env, counter = int(env), int(counter)
         ci = (env + counter * self.num_envs) % len(self.configurations)
-        u, ti, var = (episode_bits(seed, env, counter, j) for j in range(3))
+        key = episode_key(seed, env, counter)
+        u, ti, var = (episode_bits(seed, env, counter, j, key) for j in range(3))
         n_var = len(self.patients[self.configurations[ci]["patient"]].variants)
         variant = 1 + ((var * (n_var - 1)) >> 32) if (self.augment and n_var > 1) else 0
         return self._make(ci, u / 2.0**32, (ti * len(self.target_lists[ci])) >> 32, variant,
