@@ -91,8 +91,16 @@ def main(argv: list[str]) -> int:
     if cmd == "setup":
         return 0
     if cmd == "demo":
-        out = rest[0] if rest else str(ROOT / "out" / "demo")
-        return subprocess.call([py, "-m", "endonav.vessel_builder.demo", "--out", out], env=_env())
+        # 1. patients: a small synthetic dataset, its table and pictures (~10 s);
+        # 2. the PEF experiment `demo`: pyramid, baselines, evaluation, report (~3 min on 2
+        #    cores; pef's stand-in environment). A rerun reuses the finished nodes.
+        out = Path(rest[0]) if rest else ROOT / "out" / "demo"
+        rc = subprocess.call([py, "-m", "endonav.vessel_builder.demo", "--out", str(out)],
+                             env=_env())
+        if rc != 0:
+            return rc
+        return subprocess.call([py, "-m", "endonav.pef.cli", "run", "demo", "--root",
+                                str(out / "pef")], env=_env())
     if cmd == "test":
         args = list(rest)
         if "--slow" in args:
