@@ -45,8 +45,8 @@ class SolverConfig:
     # solve (constraint filtering: inverse mass w (I - beta n n^T)); 1.0 made the linearised
     # system blow up at the first contact, 0.9 measured best (README, Wall)
     contact_filter: float = 0.9
-    # s: a rod laid straight by a reset regains its tip's rest curvature linearly over this
-    # time (a straight-laid curved tip springing back in one substep tore segments: README)
+    # s: after a reset a rod's rest shape moves from the shape it was laid in to its own over
+    # this time (relax_envs; a laid rod springing back in one substep tore segments: README)
     shape_relax_time: float = 0.5
 
     def __post_init__(self) -> None:
