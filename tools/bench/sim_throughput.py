@@ -40,9 +40,6 @@ _PATIENTS: dict = {}
 
 
 def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0):
-    import sys
-    from pathlib import Path
-
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -53,10 +50,8 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
         relax_envs,
         reset_envs,
     )
+    from endonav.devicesim.soak import random_start
     from endonav.vessel_builder.synth import synth_patient
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from sim_soak import random_start
 
     devs = [GUIDEWIRE_0035] if devices == "wire" else [GUIDEWIRE_0035, MP_CATHETER_0441]
     nd = len(devs)

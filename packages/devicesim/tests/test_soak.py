@@ -1,0 +1,35 @@
+"""Containment soak in the default suite: thousands of random-action control steps over three
+synthetic patients (issue 3's "no non-finite value and no vertex outside the lumen beyond a
+stated tolerance"). Faulted environments (a segment torn beyond 1.5x: the known failure when a
+tip is pushed head-on into the wall, devicesim README "Soak") are flagged, reset and counted;
+the count is bounded so that a regression shows."""
+
+import numpy as np
+import pytest
+
+from endonav.devicesim.soak import load_trees, soak
+
+TOLERANCE_MM = 0.2  # vertex beyond its device radius, brute-force distance (measured 0.10)
+
+
+@pytest.fixture(scope="module")
+def trees():
+    return load_trees([0, 1, 2])
+
+
+@pytest.mark.parametrize("devices, steps, max_faults", [
+    ("wire", 800, 8),            # 2400 env-steps; measured 5
+    ("wire+catheter", 300, 10),  # 900 env-steps; measured 6
+])
+def test_random_soak_stays_in_the_lumen_and_finite(trees, devices, steps, max_faults):
+    lines = []
+    res = soak(trees, steps, envs_per_patient=1, devices=devices, device="cpu", seed=0,
+               check_every=5, log=lines.append)
+    assert res["envs"] * steps >= 900
+    assert res["nonfinite_faults"] == 0, lines
+    assert res["max_penetration_mm"] < TOLERANCE_MM, res["worst"]
+    print(devices, "faults", res["faults"], "of", res["envs"] * steps, "worst mm",
+          round(res["max_penetration_mm"], 4), "s/step", round(res["seconds_per_control_step"], 4))
+    assert res["faults"] <= max_faults, lines
+    lo, hi = res["inserted_range_mm"]
+    assert np.isfinite(lo) and hi - lo > 100.0  # the soak did travel
