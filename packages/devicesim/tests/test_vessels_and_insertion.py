@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import warp as wp
 from devicesim_helpers import bend_tube
 
 from endonav.devicesim import (
@@ -270,3 +271,31 @@ def test_angled_tip_turning_in_a_narrow_bent_tube_stays_in_the_lumen(mu):
     assert state.fault.numpy()[0] == 0
     assert worst < 0.2
     assert abs(state.rotation.numpy()[0] - 20 * np.pi * (1 / 7.5)) < 1e-3
+
+
+def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
+    """On the CPU the solver records one substep's launches and replays them; the result is
+    the same, bit for bit, as launching every kernel anew (wire + catheter in the bend tube)."""
+    pts, radii = bend_tube()
+    tube = TubeSet.from_polyline(pts, radii)
+    out = []
+    for replay in (True, False):
+        b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
+        b.add_envs([b.add_vasculature(tube)] * 2)
+        model = b.finalize("cpu")
+        state, control = model.state(), model.control()
+        reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
+        control.translation_speed.assign(np.array([30.0, 20.0, -10.0, 25.0], np.float32))
+        control.rotation_speed.assign(np.array([1.0, -2.0, 3.0, 0.5], np.float32))
+        solver = SolverCosseratDirect(model)
+        for _ in range(3):
+            if replay:
+                solver.step(state, state, control)
+            else:
+                p = solver.params((1.0 / 7.5) / solver.config.substeps)
+                for _ in range(solver.config.substeps):
+                    solver._substep(state, control, p, wp.launch)
+        out.append([state.positions.numpy(), state.orientations.numpy(),
+                    state.inserted_length.numpy(), state.fault.numpy()])
+    for a, b in zip(*out, strict=True):
+        assert np.array_equal(a, b)

@@ -86,6 +86,7 @@ class SolverCosseratDirect:
             self._slaved = wp.zeros(nv, dtype=wp.int32)
         self._params_dt = None
         self._params = None
+        self._recorded = None  # CPU: (state, control, dt, recorded launches of a substep)
 
     def params(self, dt_sub: float) -> rk.Params:
         if self._params_dt != dt_sub:
@@ -117,61 +118,79 @@ class SolverCosseratDirect:
         m = self.model
         p = self.params(dt / self.config.substeps)
         s = state_out
+        if wp.get_device(m.device).is_cuda:
+            for _ in range(self.config.substeps):
+                self._substep(s, control, p, wp.launch)
+            return
+        # CPU: Warp's per-launch argument packing (~20 us) is most of a small batch's step, so
+        # one substep's launches are recorded once (for these State, Control and dt) and
+        # replayed; the kernels and their order are the same as on the GPU
+        rec = self._recorded
+        if rec is None or rec[0] is not s or rec[1] is not control or rec[2] != p.dt:
+            cmds = []
+            self._substep(s, control, p,
+                          lambda *a, **kw: cmds.append(wp.launch(*a, record_cmd=True, **kw)))
+            rec = self._recorded = (s, control, p.dt, cmds)
+        for _ in range(self.config.substeps):
+            for cmd in rec[3]:
+                cmd.launch()
+
+    def _substep(self, s: State, control: Control, p, launch) -> None:
+        """The launches of one substep, in order, through ``launch`` (wp.launch or a recorder)."""
+        m = self.model
         n_rods = m.n_envs * m.n_devices
         n_vert = m.n_envs * m.vertices_per_env
         dev = m.device
-        for _ in range(self.config.substeps):
-            wp.launch(rk.advance_and_resample, n_rods, device=dev, inputs=[
-                m.layout, m.dev, p, m.env_insertion_point, m.env_insertion_frame,
-                control.translation_speed, control.rotation_speed, s.fault,
-                s.inserted_length, s.rotation, s.positions, s.velocities, s.orientations,
-                s.angular_velocities, s.material_coords,
-                self._x, self._v, self._q, self._w, self._u, s.tip_shape])
-            wp.launch(rk.predict, n_vert, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, control.tip_force, self._x, self._v, self._q,
-                self._w, self._u, s.positions, self._x_prev, s.orientations, self._q_prev,
-                s.material_coords, self._lam])
-            walled = len(m.vasculatures) > 0
+        launch(rk.advance_and_resample, n_rods, device=dev, inputs=[
+            m.layout, m.dev, p, m.env_insertion_point, m.env_insertion_frame,
+            control.translation_speed, control.rotation_speed, s.fault,
+            s.inserted_length, s.rotation, s.positions, s.velocities, s.orientations,
+            s.angular_velocities, s.material_coords,
+            self._x, self._v, self._q, self._w, self._u, s.tip_shape])
+        launch(rk.predict, n_vert, device=dev, inputs=[
+            m.layout, m.dev, p, s.fault, control.tip_force, self._x, self._v, self._q,
+            self._w, self._u, s.positions, self._x_prev, s.orientations, self._q_prev,
+            s.material_coords, self._lam])
+        walled = len(m.vasculatures) > 0
+        if walled:
+            launch(ck.find_contacts, n_vert, device=dev, inputs=[
+                m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
+                self._segment_plane, self._contact_normal, 0])
+        self._carry_inner(s, launch)
+        phases = (0,) if m.coaxial is None else (1, 2)
+        for _ in range(self.config.iterations):
+            for phase in phases:
+                launch(rk.solve_rods, n_rods, device=dev, inputs=[
+                    m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+                    s.material_coords, s.positions, s.orientations, self._lam,
+                    self._contact_normal, s.inserted_length, self._slaved, self._g,
+                    self._y, s.tip_shape, s.laid_rest, phase])
+                if phase == 1:
+                    self._carry_inner(s, launch)  # the catheter moved: carry the wire with it
             if walled:
-                wp.launch(ck.find_contacts, n_vert, device=dev, inputs=[
-                    m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
-                    self._segment_plane, self._contact_normal, 0])
-            self._carry_inner(s)
-            phases = (0,) if m.coaxial is None else (1, 2)
-            for _ in range(self.config.iterations):
-                for phase in phases:
-                    wp.launch(rk.solve_rods, n_rods, device=dev, inputs=[
-                        m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                        s.material_coords, s.positions, s.orientations, self._lam,
-                        self._contact_normal, s.inserted_length, self._slaved, self._g,
-                        self._y, s.tip_shape, s.laid_rest, phase])
-                    if phase == 1:
-                        self._carry_inner(s)  # the catheter moved: carry the wire with it
-                if walled:
-                    wp.launch(ck.find_contacts, n_vert, device=dev, inputs=[
-                        m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
-                        self._segment_plane, self._contact_normal, 1])
-                    wp.launch(ck.contain_vertices, n_vert, device=dev, inputs=[
-                        m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
-                        self._x_prev, s.positions, self._contact_normal])
-                    for parity in (0, 1):
-                        wp.launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
-                            m.layout, m.dev, s.fault, parity, self._segment_plane,
-                            s.positions, self._contact_normal])
-                self._carry_inner(s)
-            wp.launch(rk.update_velocities, n_vert, device=dev, inputs=[
-                m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
-                s.material_coords, s.velocities, s.angular_velocities, s.fault])
+                launch(ck.find_contacts, n_vert, device=dev, inputs=[
+                    m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
+                    self._segment_plane, self._contact_normal, 1])
+                launch(ck.contain_vertices, n_vert, device=dev, inputs=[
+                    m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
+                    self._x_prev, s.positions, self._contact_normal])
+                for parity in (0, 1):
+                    launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
+                        m.layout, m.dev, s.fault, parity, self._segment_plane,
+                        s.positions, self._contact_normal])
+            self._carry_inner(s, launch)
+        launch(rk.update_velocities, n_vert, device=dev, inputs=[
+            m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
+            s.material_coords, s.velocities, s.angular_velocities, s.fault])
 
-    def _carry_inner(self, s: State) -> None:
+    def _carry_inner(self, s: State, launch=wp.launch) -> None:
         m = self.model
         if m.coaxial is None:
             return
         inner, outer, _ = m.coaxial
-        wp.launch(ck.carry_inner, m.n_envs * m.devices[inner].n_vertices, device=m.device,
-                  inputs=[m.layout, m.dev, s.fault, inner, outer, s.inserted_length,
-                          s.rotation, s.material_coords, s.positions, s.orientations,
-                          self._slaved])
+        launch(ck.carry_inner, m.n_envs * m.devices[inner].n_vertices, device=m.device,
+               inputs=[m.layout, m.dev, s.fault, inner, outer, s.inserted_length, s.rotation,
+                       s.material_coords, s.positions, s.orientations, self._slaved])
 
     def capture_graph(self, state: State, control: Control, dt: float = CONTROL_DT):
         """Record one in-place control step as a CUDA graph; replay with ``wp.capture_launch``."""
