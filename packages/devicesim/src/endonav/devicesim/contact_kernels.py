@@ -163,25 +163,27 @@ def find_contacts(
     if i < n - 1:
         hit = wall_distance(walls, g, p, radius)
         if hit[3] + radius > -CONTACT_RANGE:
-            pv = vertex_plane[tid]
-            if not has_vertex_plane or (
-                    hit[3] + radius > wp.dot(wp.vec3(pv[0], pv[1], pv[2]), p) - pv[3]
-                    + STALE_PLANE):
-                nrm = wp.vec3(hit[0], hit[1], hit[2])
-                vertex_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
-                                            wp.dot(nrm, p) - hit[3] - radius)
-                if hit[3] + radius > -CONTACT_SKIN and refresh == 0:
-                    contact_normal[tid] = nrm
+            vertex_plane[tid] = plane_for(hit, p, radius, vertex_plane[tid], has_vertex_plane)
+            if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: a new plane
+                contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
         mid = 0.5 * (p + x_start[tid + 1])
         hit = wall_distance(walls, g, mid, radius)
         if hit[3] + radius > -CONTACT_RANGE:
-            ps = segment_plane[tid]
-            if not has_segment_plane or (
-                    hit[3] + radius > wp.dot(wp.vec3(ps[0], ps[1], ps[2]), mid) - ps[3]
-                    + STALE_PLANE):
-                nrm = wp.vec3(hit[0], hit[1], hit[2])
-                segment_plane[tid] = wp.vec4(nrm[0], nrm[1], nrm[2],
-                                             wp.dot(nrm, mid) - hit[3] - radius)
+            segment_plane[tid] = plane_for(hit, mid, radius, segment_plane[tid],
+                                           has_segment_plane)
+
+
+@wp.func
+def plane_for(hit: wp.vec4, q: wp.vec3, radius: float, plane: wp.vec4, has_plane: bool):
+    """The contact plane of point q: the wall's tangent plane from ``hit`` (outward normal,
+    signed distance) with the device radius, unless q already has a ``plane`` that is not
+    stale (it does not put q ``STALE_PLANE`` farther inside than the wall really is)."""
+    nrm = wp.vec3(hit[0], hit[1], hit[2])
+    if has_plane and not (
+            hit[3] + radius > wp.dot(wp.vec3(plane[0], plane[1], plane[2]), q) - plane[3]
+            + STALE_PLANE):
+        return plane
+    return wp.vec4(nrm[0], nrm[1], nrm[2], wp.dot(nrm, q) - hit[3] - radius)
 
 
 @wp.kernel
