@@ -265,6 +265,8 @@ def main() -> None:
     ]
     if args.compile:
         variants.append(("compile_graph_tf32_lstm", {**graph, "compile": True}, "high"))
+        variants.append(("compile_graph_tf32_nolstm", {**graph, "compile": True, "lstm_dim": 0},
+                         "high"))
     only = set(filter(None, args.variants.split(",")))
     for name, change, precision in variants if "updates" in sections else []:
         if (args.skip_eager and not change["cuda_graph"]) or (only and name not in only):
