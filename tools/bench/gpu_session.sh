@@ -17,11 +17,14 @@ part() {  # limit name command...
   echo "--- $name rc=$? $(date -u +%T)"
   grep -v '^Module\|^Warp\|^   ' "$O/$name.log" | tail -n "${TAIL:-14}"
 }
-L_SIM=${L_SIM:-120} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
-TAIL=8 part "$L_SIM" sim_wire python3 tools/bench/sim_throughput.py --device cuda:0 \
-  --devices wire --steps 30 --kernels --out "$O/sim_wire.json"
-TAIL=8 part "$L_SIM" sim_pair python3 tools/bench/sim_throughput.py --device cuda:0 \
-  --devices wire+catheter --steps 30 --kernels --out "$O/sim_pair.json"
+L_SIM=${L_SIM:-90} L_PCR=${L_PCR:-60} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
+for D in wire+catheter wire; do
+  TAIL=8 part "$L_SIM" "sim_${D/+/_}_thomas" python3 tools/bench/sim_throughput.py --device cuda:0 \
+    --devices $D --rod-solver thomas --steps 30 --kernels --out "$O/sim_${D/+/_}_thomas.json"
+  TAIL=6 part "$L_PCR" "sim_${D/+/_}_pcr" python3 tools/bench/sim_throughput.py --device cuda:0 \
+    --devices $D --rod-solver pcr --envs 1 64 256 1024 --steps 30 --kernels \
+    --out "$O/sim_${D/+/_}_pcr.json"
+done
 part "$L_ENV" env python3 tools/bench/env_throughput.py --device cuda:0 \
   --trees .cache/taskD_trees.json --envs 4096 1024 16384 --steps 10 --repeats 3 --overhead \
   --out "$O/env.json"

@@ -39,7 +39,8 @@ def card_name() -> str:
 _PATIENTS: dict = {}
 
 
-def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0):
+def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0,
+          rod_solver="auto"):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -86,6 +87,7 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
         getattr(state, name).assign(tiled[:n_envs].reshape(n_envs * per, *a.shape[1:]))
     relax_envs(model, state)
     solver = SolverCosseratDirect(model, SolverConfig(
+        rod_solver=rod_solver,
         **{k: v for k, v in (("substeps", substeps), ("iterations", iterations)) if v}))
     control = model.control()
     control.translation_speed.assign(rng.uniform(-40.0, 40.0, n_envs * nd).astype(np.float32))
@@ -94,13 +96,14 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
     return model, solver, state, control
 
 
-def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64):
+def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64,
+        rod_solver="auto"):
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
         free0 = wp.get_mempool_used_mem_current(dev) if wp.is_mempool_enabled(dev) else 0
     model, solver, state, control = build(n_envs, device, devices, patients, substeps,
-                                          iterations, pool)
+                                          iterations, pool, rod_solver=rod_solver)
     graph = None
     if dev.is_cuda:
         graph = solver.capture_graph(state, control)
@@ -116,7 +119,7 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
     wp.synchronize_device(dev)
     elapsed = time.perf_counter() - t0
     row = {
-        "envs": n_envs, "steps": steps, "seconds": elapsed,
+        "envs": n_envs, "steps": steps, "seconds": elapsed, "rod_solver": solver.rod_solver,
         "control_steps_per_s": n_envs * steps / elapsed,
         "faulty_fraction": float(state.fault.numpy().mean()),
         "mean_inserted_mm": float(state.inserted_length.numpy().mean()),
@@ -145,6 +148,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     ap.add_argument("--pool", type=int, default=64, help="distinct episode starts")
     ap.add_argument("--kernels", action="store_true")
+    ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr"], default="auto",
+                    help="SolverConfig.rod_solver (auto: pcr on a GPU up to pcr_max_envs)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -153,9 +158,10 @@ def main(argv=None):
     for n in args.envs:
         row = run(n, args.device, args.devices, list(range(args.patients)), args.steps,
                   args.substeps, args.iterations, args.kernels and n == max(args.envs),
-                  args.pool)
+                  args.pool, args.rod_solver)
         rows.append(row)
-        print(f"{n:6d} envs  {row['control_steps_per_s']:12.1f} control steps/s  "
+        print(f"{n:6d} envs  {row['rod_solver']:6s} {row['control_steps_per_s']:12.1f} "
+              f"control steps/s  {1e3 * row['seconds'] / row['steps']:8.2f} ms/step  "
               f"faulty {row['faulty_fraction']:.3f}"
               + (f"  {row['gpu_bytes_per_env'] / 1024:.1f} KiB/env"
                  if "gpu_bytes_per_env" in row else ""), flush=True)

@@ -28,6 +28,7 @@ import warp as wp
 
 from endonav.devicesim import contact_kernels as ck
 from endonav.devicesim import rod_kernels as rk
+from endonav.devicesim import rod_parallel as rp
 from endonav.devicesim.model import Control, Model, State
 
 CONTROL_DT = 1.0 / 7.5  # paper: about 7.5 Hz control
@@ -48,8 +49,19 @@ class SolverConfig:
     # s: after a reset a rod's rest shape moves from the shape it was laid in to its own over
     # this time (relax_envs; a laid rod springing back in one substep tore segments: README)
     shape_relax_time: float = 0.5
+    # the per-rod linear solve: "thomas" (one thread per rod, O(N): best for large batches and
+    # on the CPU), "pcr" (parallel cyclic reduction, one thread per segment, O(N log N): lower
+    # latency while the batch leaves the GPU idle; rod_parallel.py) or "auto" (pcr on a CUDA
+    # device with at most pcr_max_envs environments, else thomas). Same results to round-off.
+    rod_solver: str = "auto"
+    pcr_max_envs: int = 256
 
     def __post_init__(self) -> None:
+        if self.rod_solver not in ("auto", "thomas", "pcr"):
+            raise ValueError(f"SolverConfig: rod_solver = {self.rod_solver!r} must be 'auto', "
+                             "'thomas' or 'pcr'")
+        if int(self.pcr_max_envs) < 0:
+            raise ValueError("SolverConfig: pcr_max_envs must be >= 0")
         for key in ("substeps", "iterations"):
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"SolverConfig: {key} must be >= 1")
@@ -84,6 +96,22 @@ class SolverCosseratDirect:
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
             self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
+        cfg = self.config
+        self.rod_solver = cfg.rod_solver
+        if self.rod_solver == "auto":
+            gpu = wp.get_device(m.device).is_cuda
+            self.rod_solver = "pcr" if gpu and m.n_envs <= cfg.pcr_max_envs else "thomas"
+        if self.rod_solver == "pcr":
+            self._pcr_levels = max(1, math.ceil(math.log2(
+                max(dv.n_vertices - 1 for dv in m.devices))))
+            with wp.ScopedDevice(m.device):
+                self._pcr = [
+                    tuple(wp.zeros(ns, dtype=t) for t in (
+                        wp.spatial_matrixd, wp.spatial_matrixd, wp.spatial_matrixd,
+                        wp.spatial_vectord, wp.spatial_matrixd))  # A, B, C, D, B^-1
+                    for _ in range(2)]
+                self._jac = (wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.mat33d),
+                             wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.float64))
         self._params_dt = None
         self._params = None
         self._recorded = None  # CPU: (state, control, dt, recorded launches of a substep)
@@ -160,11 +188,7 @@ class SolverCosseratDirect:
         phases = (0,) if m.coaxial is None else (1, 2)
         for _ in range(self.config.iterations):
             for phase in phases:
-                launch(rk.solve_rods, n_rods, device=dev, inputs=[
-                    m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                    s.material_coords, s.positions, s.orientations, self._lam,
-                    self._contact_normal, s.inserted_length, self._slaved, self._g,
-                    self._y, s.tip_shape, s.laid_rest, phase])
+                self._solve_rods(s, p, phase, launch)
                 if phase == 1:
                     self._carry_inner(s, launch)  # the catheter moved: carry the wire with it
             if walled:
@@ -182,6 +206,37 @@ class SolverCosseratDirect:
         launch(rk.update_velocities, n_vert, device=dev, inputs=[
             m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
             s.material_coords, s.velocities, s.angular_velocities, s.fault])
+
+    def _solve_rods(self, s: State, p, phase: int, launch) -> None:
+        """One XPBD iteration of every rod of ``phase``: the Thomas kernel, or the PCR chain."""
+        m = self.model
+        dev = m.device
+        if self.rod_solver == "thomas":
+            launch(rk.solve_rods, m.n_envs * m.n_devices, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+                s.material_coords, s.positions, s.orientations, self._lam,
+                self._contact_normal, s.inserted_length, self._slaved, self._g,
+                self._y, s.tip_shape, s.laid_rest, phase])
+            return
+        n_seg = m.n_envs * m.segments_per_env
+        sets, jac = self._pcr, self._jac
+        a0, b0, c0, d0, binv0 = sets[0]
+        launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
+            m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+            s.material_coords, s.positions, s.orientations, self._lam, self._contact_normal,
+            s.inserted_length, self._slaved, s.tip_shape, s.laid_rest, phase,
+            b0, c0, d0, binv0, *jac])
+        for level in range(self._pcr_levels):
+            launch(rp.pcr_level, n_seg, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, phase, 1 << level, int(level == 0),
+                *sets[level % 2], *sets[(level + 1) % 2]])
+        last = sets[self._pcr_levels % 2]
+        launch(rp.pcr_finish, n_seg, device=dev, inputs=[
+            m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y, self._lam])
+        launch(rp.apply_updates, n_seg, device=dev, inputs=[
+            m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
+            s.orientations, self._lam, self._contact_normal, self._slaved, phase, self._y,
+            *jac])
 
     def _carry_inner(self, s: State, launch=wp.launch) -> None:
         m = self.model

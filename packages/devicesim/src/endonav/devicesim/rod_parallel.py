@@ -1,0 +1,314 @@
+"""The rod solve of ``rod_kernels.solve_rods`` spread over one thread per segment.
+
+``solve_rods`` gives each rod one thread, which assembles the block-tridiagonal system of the
+linearised XPBD step, runs the block Thomas algorithm along the rod and applies the update: a
+chain of ~160 dependent 6x6 float64 block steps. On a GPU that chain is the control step's
+latency, whatever the batch (about 1 ms per solve, ~100 ms per control step for the coaxial
+pair), while a few environments leave almost every core idle.
+
+Here the same system is solved with parallel cyclic reduction (PCR; Hockney 1965, Hockney and
+Jesshope 1981, block form as in Hirshman et al. 2010, "BCYCLIC"): one thread per block row,
+``ceil(log2 N)`` levels, each eliminating the couplings at distance ``s`` and doubling it,
+
+    alpha_j = -A_j B_{j-s}^-1,   gamma_j = -C_j B_{j+s}^-1
+    A'_j = alpha_j A_{j-s}       C'_j = gamma_j C_{j+s}
+    B'_j = B_j + alpha_j C_{j-s} + gamma_j A_{j+s}
+    D'_j = D_j + alpha_j D_{j-s} + gamma_j D_{j+s}
+
+until every row is decoupled and ``dlambda_j = B_j^-1 D_j``. Rows of an SPD block-tridiagonal
+matrix stay SPD under these eliminations (each B'_j is a Schur complement), so the 6x6
+inverses need no pivoting, as in the Thomas path. The work is O(N log N) instead of O(N) and
+every level goes through memory, so this path wins while the batch is small (latency-bound)
+and loses when it is large (``SolverConfig.rod_solver = "auto"`` chooses). Assembly and the
+update are the same formulas as ``solve_rods`` (shared ``wp.func``), applied per segment; the
+results agree with the Thomas path to float64 round-off (tested).
+
+Storage: per segment, two sets (ping-pong) of the A, B, C, B^-1 6x6 blocks and the right-hand
+side, plus the Jacobian pieces the update needs: about 2.6 KB per segment, allocated only when
+the path is used.
+"""
+
+# ruff: noqa: UP018  (int(0) / float(0.0) declare mutable Warp variables)
+from __future__ import annotations
+
+import warp as wp
+
+from endonav.devicesim.rod_kernels import (
+    D0,
+    D1,
+    D_HALF,
+    F64,
+    Devices,
+    Layout,
+    Params,
+    block66_d,
+    block_jacobian,
+    bottom3_d,
+    carried_mass_factor,
+    inverse66_d,
+    inverse_inertia,
+    inverse_mass,
+    rotate_body,
+    stack6_d,
+    top3_d,
+    vertex_mass,
+)
+
+
+@wp.func
+def segment_owner(layout: Layout, dev: Devices, tid: int):
+    """(environment, device, segment index j along the rod) of global segment ``tid``."""
+    e = tid / layout.segments_per_env
+    local = tid - e * layout.segments_per_env
+    d = int(0)
+    for k in range(layout.n_devices):
+        if local >= dev.segment_offset[k]:
+            d = k
+    return e, d, local - dev.segment_offset[d]
+
+
+@wp.func
+def skip_segment(params: Params, fault: wp.array(dtype=wp.int32), e: int, d: int, phase: int):
+    """The solve_rods rules: faulted environments rest; phase 1 all but the inner device,
+    phase 2 only the inner one (the wire's free part after the catheter moved)."""
+    if fault[e] != 0:
+        return True
+    if phase == 1 and d == params.coax_inner:
+        return True
+    if phase == 2 and d != params.coax_inner:
+        return True
+    return False
+
+
+@wp.kernel
+def assemble_blocks(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    insertion_frame: wp.array(dtype=wp.quat),
+    rotation: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    lam: wp.array(dtype=wp.spatial_vectord),
+    contact_normal: wp.array(dtype=wp.vec3),
+    inserted: wp.array(dtype=float),
+    slaved: wp.array(dtype=wp.int32),
+    tip_shape: wp.array(dtype=float),
+    laid_rest: wp.array(dtype=wp.quat),
+    phase: int,
+    diag: wp.array(dtype=wp.spatial_matrixd),
+    upper: wp.array(dtype=wp.spatial_matrixd),
+    rhs: wp.array(dtype=wp.spatial_vectord),
+    diag_inv: wp.array(dtype=wp.spatial_matrixd),
+    jac_s: wp.array(dtype=wp.mat33d),
+    jac_ba: wp.array(dtype=wp.mat33d),
+    jac_bb: wp.array(dtype=wp.mat33d),
+    jac_inv_l: wp.array(dtype=wp.float64),
+):
+    """Row j of the system (diagonal block, the block coupling it to row j + 1, right-hand
+    side), exactly as ``solve_rods`` builds it, and the Jacobian pieces of the update."""
+    tid = wp.tid()
+    e, d, j = segment_owner(layout, dev, tid)
+    if skip_segment(params, fault, e, d, phase):
+        return
+    n = dev.n_vertices[d]
+    ns = n - 1
+    rod = e * layout.n_devices + d
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    beta = params.contact_filter
+    eye = wp.identity(n=3, dtype=wp.float64)
+    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
+    l_in = float(0.0)
+    l_out = float(0.0)
+    inner_shape = float(1.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
+        inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
+    shape = tip_shape[rod]
+    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out, shape,
+                         inner_shape, laid_rest)
+    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
+    wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
+    w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta, slaved,
+                       carried_mass_factor(dev, params, d, u[vb + j], l_in, l_out))
+    w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta, slaved,
+                       carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
+    ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
+        + cur.js * wt_j * wp.transpose(cur.js)
+    sbm = cur.js * wt_j * wp.transpose(cur.ba)
+    bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
+        + wp.diag(cur.alpha_b)
+    a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
+    lam_j = lam[tid]
+    rhs[tid] = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
+                        -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
+    u_j = wp.spatial_matrixd()
+    if j + 1 < ns:
+        nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid_rest)
+        u_j = block66_d((-cur.inv_l * nxt.inv_l) * w_k, wp.mat33d(),
+                        cur.bb * wt_k * wp.transpose(nxt.js),
+                        cur.bb * wt_k * wp.transpose(nxt.ba))
+    diag[tid] = a_jj
+    upper[tid] = u_j
+    diag_inv[tid] = inverse66_d(a_jj)
+    jac_s[tid] = cur.js
+    jac_ba[tid] = cur.ba
+    jac_bb[tid] = cur.bb
+    jac_inv_l[tid] = cur.inv_l
+
+
+@wp.kernel
+def pcr_level(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    phase: int,
+    stride: int,
+    first: int,
+    a_in: wp.array(dtype=wp.spatial_matrixd),
+    b_in: wp.array(dtype=wp.spatial_matrixd),
+    c_in: wp.array(dtype=wp.spatial_matrixd),
+    d_in: wp.array(dtype=wp.spatial_vectord),
+    binv_in: wp.array(dtype=wp.spatial_matrixd),
+    a_out: wp.array(dtype=wp.spatial_matrixd),
+    b_out: wp.array(dtype=wp.spatial_matrixd),
+    c_out: wp.array(dtype=wp.spatial_matrixd),
+    d_out: wp.array(dtype=wp.spatial_vectord),
+    binv_out: wp.array(dtype=wp.spatial_matrixd),
+):
+    """One PCR level at distance ``stride``. ``first``: the lower blocks are not stored yet;
+    the system is symmetric, so A_j = C_{j-1}^T."""
+    tid = wp.tid()
+    e, d, j = segment_owner(layout, dev, tid)
+    if skip_segment(params, fault, e, d, phase):
+        return
+    ns = dev.n_vertices[d] - 1
+    s = stride
+    b = b_in[tid]
+    rhs = d_in[tid]
+    a_new = wp.spatial_matrixd()
+    c_new = wp.spatial_matrixd()
+    if j - s >= 0:
+        a_j = wp.spatial_matrixd()
+        a_m = wp.spatial_matrixd()  # A_{j-s}
+        if first != 0:
+            a_j = wp.transpose(c_in[tid - 1])
+            if j - s - 1 >= 0:
+                a_m = wp.transpose(c_in[tid - s - 1])
+        else:
+            a_j = a_in[tid]
+            a_m = a_in[tid - s]
+        alpha = -(a_j * binv_in[tid - s])
+        a_new = alpha * a_m
+        b = b + alpha * c_in[tid - s]
+        rhs = rhs + alpha * d_in[tid - s]
+    if j + s < ns:
+        a_p = wp.spatial_matrixd()  # A_{j+s}
+        if first != 0:
+            a_p = wp.transpose(c_in[tid + s - 1])
+        else:
+            a_p = a_in[tid + s]
+        gamma = -(c_in[tid] * binv_in[tid + s])
+        c_new = gamma * c_in[tid + s]
+        b = b + gamma * a_p
+        rhs = rhs + gamma * d_in[tid + s]
+    a_out[tid] = a_new
+    b_out[tid] = b
+    c_out[tid] = c_new
+    d_out[tid] = rhs
+    binv_out[tid] = inverse66_d(b)
+
+
+@wp.kernel
+def pcr_finish(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    phase: int,
+    d_in: wp.array(dtype=wp.spatial_vectord),
+    binv_in: wp.array(dtype=wp.spatial_matrixd),
+    dlam: wp.array(dtype=wp.spatial_vectord),
+    lam: wp.array(dtype=wp.spatial_vectord),
+):
+    """Every row decoupled: dlambda_j = B_j^-1 D_j; lambda += dlambda."""
+    tid = wp.tid()
+    e, d, j = segment_owner(layout, dev, tid)
+    if skip_segment(params, fault, e, d, phase):
+        return
+    dl = binv_in[tid] * d_in[tid]
+    dlam[tid] = dl
+    lam[tid] = lam[tid] + dl
+
+
+@wp.kernel
+def apply_updates(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    inserted: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    lam: wp.array(dtype=wp.spatial_vectord),
+    contact_normal: wp.array(dtype=wp.vec3),
+    slaved: wp.array(dtype=wp.int32),
+    phase: int,
+    dlam: wp.array(dtype=wp.spatial_vectord),
+    jac_s: wp.array(dtype=wp.mat33d),
+    jac_ba: wp.array(dtype=wp.mat33d),
+    jac_bb: wp.array(dtype=wp.mat33d),
+    jac_inv_l: wp.array(dtype=wp.float64),
+):
+    """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, with
+    the wall's hold and release of ``solve_rods`` (the proximal vertex stays pinned)."""
+    tid = wp.tid()
+    e, d, j = segment_owner(layout, dev, tid)
+    if skip_segment(params, fault, e, d, phase):
+        return
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    beta = params.contact_filter
+    l_in = float(0.0)
+    l_out = float(0.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
+    dl = dlam[tid]
+    dls = top3_d(dl)
+    dlb = bottom3_d(dl)
+    inv_l = jac_inv_l[tid]
+    inv_l_prev = D0
+    dls_prev = wp.vec3d()
+    dlb_prev = wp.vec3d()
+    lam_s_prev = wp.vec3d()
+    bb_prev = wp.mat33d()
+    if j > 0:
+        inv_l_prev = jac_inv_l[tid - 1]
+        dls_prev = top3_d(dlam[tid - 1])
+        dlb_prev = bottom3_d(dlam[tid - 1])
+        lam_s_prev = top3_d(lam[tid - 1])
+        bb_prev = jac_bb[tid - 1]
+    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
+        dev, params, d, u[vb + j], l_in, l_out))
+    if slaved[vb + j] != 0:
+        w_free = D0
+    nrm = wp.vec3d(contact_normal[vb + j])
+    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
+    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
+        force = inv_l * top3_d(lam[tid]) - inv_l_prev * lam_s_prev
+        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
+        if wp.dot(nrm, force) <= D0:
+            contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
+    x[vb + j] = x[vb + j] + wp.vec3(dx)
+    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
+    dth = wt_j * (wp.transpose(jac_s[tid]) * dls + wp.transpose(jac_ba[tid]) * dlb
+                  + wp.transpose(bb_prev) * dlb_prev)
+    q[tid] = rotate_body(q[tid], wp.vec3(dth))
