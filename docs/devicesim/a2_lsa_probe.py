@@ -14,10 +14,17 @@ the wire with a stEVE-like tip shape (72 deg over 15.2 mm, uniform stiffness as 
 LSA narrowed to 1 mm radius. Also renders the baseline tip trace for patient_002 (PNG).
 Experiment code, not part of the package (devicesim README, scripted policy section).
 """
-import sys, time, numpy as np, warp as wp, torch
+# ruff: noqa: E402, E501, E701, E702, B007, F841  (experiment code, kept as it was run)
+import time
+
+import numpy as np
+import torch
+import warp as wp
+
 wp.config.quiet=True
 from endonav.devicesim.env import NavConfig, dataset_env
 from endonav.devicesim.scripted import ScriptedPolicy
+
 F=torch.nn.functional
 class Exp(ScriptedPolicy):
     def __init__(self, mode="aim", spin=1.0, **kw):
