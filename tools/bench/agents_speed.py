@@ -112,6 +112,10 @@ def graph_check(cfg, buf, device, updates=GRAPH_WARMUP + 4):
 
 
 def bench_updates(cfg, buf, device, warmup, iters):
+    if cfg.compile:
+        # a second model compiled in one process failed on the H100 (Dynamo IndexError while
+        # creating a guard, torch 2.11): start each compiled variant from a clean Dynamo
+        torch._dynamo.reset()
     agent = TDMPC2(cfg, OBS, ACT, EP_LEN, device)
     t0 = time.perf_counter()
     for _ in range(warmup):

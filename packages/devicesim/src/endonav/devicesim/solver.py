@@ -54,7 +54,7 @@ class SolverConfig:
     # latency while the batch leaves the GPU idle; rod_parallel.py) or "auto" (pcr on a CUDA
     # device with at most pcr_max_envs environments, else thomas). Same results to round-off.
     rod_solver: str = "auto"
-    pcr_max_envs: int = 256
+    pcr_max_envs: int = 1024  # H100: pcr 1.3x (wire) and 1.05x (pair) faster at 1024 envs
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr"):
