@@ -1,10 +1,15 @@
 #!/bin/bash
-# One GPU command that measures issues 3, 4 and 5 on the card it lands on (each part under its
-# own time limit, logs and JSON in $OUT). Run after staging Warp (../shared/device/README.md):
-#   source .device/base/install.sh && bash tools/bench/gpu_session.sh
+# GPU measurements for issues 3, 4 and 5 on the card it lands on, each part under its own time
+# limit, logs and JSON in $OUT. Run after staging Warp (../shared/device/README.md):
+#   source .device/base/install.sh && PARTS="sim" bash tools/bench/gpu_session.sh
 # carry: .device/part2 .device/base .whl .cache/taskD_trees.json (synthetic trees for the env)
+# A fresh machine compiles the Warp kernels first (rod_kernels 51 s on an H100): the first part
+# of a session needs the longer limit; later calls on the same warm machine reuse the cache.
+# PARTS: any of "sim env agents" (default: all; all three run past one 600 s command on a cold
+# machine: make two calls, "sim" then "env agents").
 set -u
 O=${OUT:-/tmp/gpu-session}
+PARTS=${PARTS:-sim env agents}
 mkdir -p "$O"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$O/card.txt"
 python3 -m pip install -q --no-index --no-deps --target /tmp/gym .whl/*.whl
@@ -17,18 +22,28 @@ part() {  # limit name command...
   echo "--- $name rc=$? $(date -u +%T)"
   grep -v '^Module\|^Warp\|^   ' "$O/$name.log" | tail -n "${TAIL:-14}"
 }
-L_SIM=${L_SIM:-90} L_PCR=${L_PCR:-60} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
-for D in wire+catheter wire; do
-  TAIL=8 part "$L_SIM" "sim_${D/+/_}_thomas" python3 tools/bench/sim_throughput.py --device cuda:0 \
-    --devices $D --rod-solver thomas --steps 30 --kernels --out "$O/sim_${D/+/_}_thomas.json"
-  TAIL=6 part "$L_PCR" "sim_${D/+/_}_pcr" python3 tools/bench/sim_throughput.py --device cuda:0 \
-    --devices $D --rod-solver pcr --envs 1 64 256 1024 --steps 30 --kernels \
-    --out "$O/sim_${D/+/_}_pcr.json"
-done
-part "$L_ENV" env python3 tools/bench/env_throughput.py --device cuda:0 \
-  --trees .cache/taskD_trees.json --envs 4096 1024 16384 --steps 10 --repeats 3 --overhead \
-  --out "$O/env.json"
-part "$L_AG" agents python3 tools/bench/agents_speed.py --device cuda:0 --compile --skip-eager \
-  --sections updates --variants graph_tf32_nolstm,compile_graph_tf32_nolstm,graph_tf32_lstm,compile_graph_tf32_lstm \
-  --budget $((L_AG - 10)) --out "$O/agents.json"
+L_SIM=${L_SIM:-130} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
+sim() {  # devices solver envs...
+  local d=$1 r=$2; shift 2
+  TAIL=7 part "$L_SIM" "sim_${d/+/_}_$r" python3 tools/bench/sim_throughput.py --device cuda:0 \
+    --devices "$d" --rod-solver "$r" --envs "$@" --steps 20 --kernels \
+    --out "$O/sim_${d/+/_}_$r.json"
+}
+if [[ " $PARTS " == *" sim "* ]]; then
+  for D in wire wire+catheter; do
+    sim $D blocks 1024 4096 16384
+    sim $D thomas 1 64 256 1024 4096 16384
+    sim $D pcr 1 64 256 1024
+  done
+fi
+if [[ " $PARTS " == *" env "* ]]; then
+  part "$L_ENV" env python3 tools/bench/env_throughput.py --device cuda:0 \
+    --trees .cache/taskD_trees.json --envs 4096 1024 16384 --steps 10 --repeats 3 --overhead \
+    --out "$O/env.json"
+fi
+if [[ " $PARTS " == *" agents "* ]]; then
+  part "$L_AG" agents python3 tools/bench/agents_speed.py --device cuda:0 --compile \
+    --skip-eager --sections updates --variants graph_tf32_nolstm,compile_graph_tf32_nolstm \
+    --budget $((L_AG - 10)) --out "$O/agents.json"
+fi
 echo "=== end $(date -u +%T)"

@@ -148,7 +148,7 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     ap.add_argument("--pool", type=int, default=64, help="distinct episode starts")
     ap.add_argument("--kernels", action="store_true")
-    ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr"], default="auto",
+    ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr", "blocks"], default="auto",
                     help="SolverConfig.rod_solver (auto: pcr on a GPU up to pcr_max_envs)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)

@@ -7,10 +7,11 @@ import numpy as np
 from endonav.devicesim import GUIDEWIRE_0035, ModelBuilder, SolverConfig, SolverCosseratDirect
 
 
-def beam(n_vertices=21, length=50.0, tip_arcs=(), friction=0.0):
-    """A clamped guidewire-section beam of the given free length along +x, no wall."""
+def beam(n_vertices=21, length=50.0, tip_arcs=(), friction=0.0, **spec):
+    """A clamped guidewire-section beam of the given free length along +x, no wall (``spec``:
+    more DeviceSpec fields)."""
     dv = replace(GUIDEWIRE_0035, name="beam", tip_arcs=tip_arcs, n_vertices=n_vertices,
-                 min_inserted_length=1.0)
+                 min_inserted_length=1.0, **spec)
     b = ModelBuilder([dv], initial_inserted=[length], uniform_spacing=True, friction=friction)
     b.add_free_envs(1, insertion_direction=(1.0, 0.0, 0.0))
     model = b.finalize("cpu")

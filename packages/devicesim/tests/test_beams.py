@@ -2,11 +2,11 @@
 
 import numpy as np
 from devicesim_helpers import beam, settle
-from scipy.integrate import solve_bvp
+from scipy.integrate import quad, solve_bvp
 
 
-def tip_under_load(n_vertices, length, force, steps=30):
-    dv, model = beam(n_vertices, length)
+def tip_under_load(n_vertices, length, force, steps=30, **spec):
+    dv, model = beam(n_vertices, length, **spec)
     state = model.state()
     control = model.control()
     control.tip_force.assign(np.array([force], dtype=np.float32))
@@ -24,6 +24,22 @@ def test_cantilever_small_deflection_matches_F_L3_over_3EI():
     _, tip = tip_under_load(21, length, [0.0, -force, 0.0])
     analytic = force * length**3 / (3.0 * ei)
     assert abs(-tip[1] - analytic) / analytic < 0.02
+
+
+def test_cantilever_with_a_soft_distal_section_matches_the_integral_of_the_moment():
+    """A soft tip (DeviceSpec.soft_tip_*: EI x 0.1 over the distal 25 mm, back to the shaft's
+    over 5 mm) under a small tip load F deflects by F * integral of u^2 / EI(u) du (unit-load
+    method, u from the tip), here 2.1 times the uniform beam's F L^3 / (3 EI)."""
+    length = 50.0
+    soft = {"soft_tip_length": 25.0, "soft_tip_scale": 0.1, "soft_tip_ramp": 5.0}
+    dv, _ = beam(41, length, **soft)
+    ei = dv.bending_stiffness
+    force = 0.004 * 3.0 * ei / length**2
+    _, tip = tip_under_load(41, length, [0.0, -force, 0.0], steps=40, **soft)
+    analytic = force * quad(lambda u: u * u / (ei * dv.stiffness_scale(u)), 0.0, length,
+                            points=[25.0, 30.0])[0]
+    assert analytic / (force * length**3 / (3.0 * ei)) > 2.0
+    assert abs(-tip[1] - analytic) / analytic < 0.03
 
 
 def elastica_tip(load_parameter):

@@ -302,14 +302,15 @@ def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
 
 
 def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm():
-    """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py) and "thomas"
-    (one thread per rod) solve the same block-tridiagonal systems: wire + catheter pushed and
-    turned round the bend tube for 5 control steps end within float32 round-off of each other
-    (positions ~100 mm: 1 ulp = 7.6e-6 mm), with the same contacts released and no fault."""
+    """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks"
+    (parallel assembly and update around a serial elimination) and "thomas" (one thread per
+    rod) solve the same block-tridiagonal systems: wire + catheter pushed and turned round the
+    bend tube for 5 control steps end within float32 round-off of each other (positions ~100
+    mm: 1 ulp = 7.6e-6 mm), with the same contacts released and no fault."""
     pts, radii = bend_tube()
     tube = TubeSet.from_polyline(pts, radii)
     out = {}
-    for mode in ("thomas", "pcr"):
+    for mode in ("thomas", "pcr", "blocks"):
         b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
         b.add_envs([b.add_vasculature(tube)] * 2)
         model = b.finalize("cpu")
@@ -323,11 +324,15 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
             solver.step(state, state, control)
         out[mode] = (state.positions.numpy(), state.orientations.numpy(),
                      state.fault.numpy(), solver._contact_normal.numpy())
-    (x0, q0, f0, c0), (x1, q1, f1, c1) = out["thomas"], out["pcr"]
-    assert np.abs(x0 - x1).max() < 2e-4
-    assert np.abs(q0 - q1).max() < 2e-5
-    assert np.array_equal(f0, f1) and not f0.any()
-    assert np.array_equal(np.linalg.norm(c0, axis=1) > 0.5, np.linalg.norm(c1, axis=1) > 0.5)
+    x0, q0, f0, c0 = out["thomas"]
+    assert not f0.any()
+    for mode in ("pcr", "blocks"):
+        x1, q1, f1, c1 = out[mode]
+        assert np.abs(x0 - x1).max() < 2e-4, mode
+        assert np.abs(q0 - q1).max() < 2e-5, mode
+        assert np.array_equal(f0, f1), mode
+        assert np.array_equal(np.linalg.norm(c0, axis=1) > 0.5,
+                              np.linalg.norm(c1, axis=1) > 0.5), mode
     # "auto" keeps the Thomas path on the CPU; a bad name is refused
     b = ModelBuilder([GUIDEWIRE_0035])
     b.add_envs([b.add_vasculature(tube)])

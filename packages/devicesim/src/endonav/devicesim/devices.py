@@ -50,6 +50,13 @@ class DeviceSpec:
     h_shaft: float = 8.0
     ramp_length: float = 60.0
     min_inserted_length: float = 5.0
+    # a softer distal section (BeamAdapter's "extremity" modulus; real wires have a floppy
+    # tip): over the distal ``soft_tip_length`` mm bending and torsional stiffness are
+    # ``soft_tip_scale`` times the shaft's, rising linearly to the shaft's over the next
+    # ``soft_tip_ramp`` mm. 0 (the default): uniform.
+    soft_tip_length: float = 0.0
+    soft_tip_scale: float = 1.0
+    soft_tip_ramp: float = 5.0
     # the blood the device moves with: what fills its lumen and the added mass of what it
     # displaces sideways (see effective_mass_per_length)
     fluid_density: float = 1.06e-3  # g/mm^3, blood
@@ -66,6 +73,9 @@ class DeviceSpec:
             "n_vertices": 3 <= self.n_vertices <= 4096,
             "h_tip": 0 < self.h_tip <= self.h_shaft,
             "ramp_length": self.ramp_length > 0,
+            "soft_tip_length": 0 <= self.soft_tip_length < self.length,
+            "soft_tip_scale": 0 < self.soft_tip_scale <= 1,
+            "soft_tip_ramp": self.soft_tip_ramp > 0,
         }
         for key, ok in checks.items():
             value = getattr(self, key)
@@ -103,6 +113,14 @@ class DeviceSpec:
     def bending_stiffness(self) -> float:
         """EI in g mm^3 / s^2 (1e-9 N m^2)."""
         return self.young_modulus * self.second_moment
+
+    def stiffness_scale(self, u: float) -> float:
+        """Bending / torsional stiffness at ``u`` mm from the distal tip relative to the
+        shaft's (the soft distal section; the kernels' ``stiffness_scale``)."""
+        if self.soft_tip_length <= 0 or u >= self.soft_tip_length + self.soft_tip_ramp:
+            return 1.0
+        t = min(max((u - self.soft_tip_length) / self.soft_tip_ramp, 0.0), 1.0)
+        return self.soft_tip_scale + (1.0 - self.soft_tip_scale) * t
 
     @property
     def torsional_stiffness(self) -> float:

@@ -271,6 +271,9 @@ class ModelBuilder:
         dstruct.arc_u1 = f32(arc_u1)
         dstruct.arc_curvature = f32(arc_k)
         dstruct.uniform_spacing = i32([int(self.uniform_spacing)] * nd)
+        dstruct.soft_length = f32([dv.soft_tip_length for dv in devs])
+        dstruct.soft_scale = f32([dv.soft_tip_scale for dv in devs])
+        dstruct.soft_ramp = f32([dv.soft_tip_ramp for dv in devs])
 
         margin = max(dv.radius for dv in devs) + 0.5
         grids = tuple(build_grid(t, margin, self.grid_cell_size) for t in self.vasculatures)

@@ -50,6 +50,9 @@ class Devices:
     arc_u1: wp.array(dtype=float)
     arc_curvature: wp.array(dtype=float)
     uniform_spacing: wp.array(dtype=wp.int32)  # 1: ignore the tip grading (validation rods)
+    soft_length: wp.array(dtype=float)  # soft distal section (DeviceSpec.soft_tip_*)
+    soft_scale: wp.array(dtype=float)
+    soft_ramp: wp.array(dtype=float)
 
 
 @wp.struct
@@ -116,6 +119,16 @@ def tip_turning(dev: Devices, d: int, u: float):
         if b > a:
             k_total += dev.arc_curvature[i] * wp.max(0.0, wp.min(u, b) - a)
     return k_total
+
+
+@wp.func
+def stiffness_scale(dev: Devices, d: int, u: float):
+    """EI and GJ at material coordinate u relative to the shaft's (DeviceSpec.stiffness_scale):
+    soft_scale over the distal soft_length, rising linearly to 1 over soft_ramp."""
+    if dev.soft_length[d] <= 0.0:
+        return 1.0
+    t = wp.clamp((u - dev.soft_length[d]) / dev.soft_ramp[d], 0.0, 1.0)
+    return dev.soft_scale[d] + (1.0 - dev.soft_scale[d]) * t
 
 
 @wp.func
@@ -467,8 +480,9 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
     l_m = D_HALF * (l_j + F64(l_k))
     m_j = u[vb + j] + 0.5 * float(l_j)
     m_k = u[vb + j + 1] + 0.5 * l_k
-    ei = F64(dev.bending_stiffness[d])
-    gj = F64(dev.torsional_stiffness[d])
+    soft = F64(stiffness_scale(dev, d, u[vb + j + 1]))  # at the joint between j and j + 1
+    ei = F64(dev.bending_stiffness[d]) * soft
+    gj = F64(dev.torsional_stiffness[d]) * soft
     phi = shape * (tip_turning(dev, d, m_k) - tip_turning(dev, d, m_j))
     if d == params.coax_outer and inner_inserted - (outer_inserted - u[vb + j + 1]) > 0.0:
         # the inner device runs through this joint: one combined rod (SOFA BeamAdapter's
@@ -477,8 +491,9 @@ def block_jacobian(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.ve
         # (EI_c k_c + EI_w k_w) / (EI_c + EI_w). The inner material point at the same arc from
         # the insertion point is u_w = u_c + (L_w - L_c).
         di = params.coax_inner
-        ei_w = F64(dev.bending_stiffness[di])
         shift = inner_inserted - outer_inserted
+        ei_w = F64(dev.bending_stiffness[di]) * F64(stiffness_scale(dev, di,
+                                                                    u[vb + j + 1] + shift))
         phi_w = inner_shape * (tip_turning(dev, di, m_k + shift)
                                - tip_turning(dev, di, wp.max(m_j + shift, 0.0)))
         phi = float((ei * F64(phi) + ei_w * F64(phi_w)) / (ei + ei_w))

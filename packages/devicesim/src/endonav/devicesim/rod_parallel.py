@@ -106,9 +106,11 @@ def assemble_blocks(
     jac_ba: wp.array(dtype=wp.mat33d),
     jac_bb: wp.array(dtype=wp.mat33d),
     jac_inv_l: wp.array(dtype=wp.float64),
+    want_inverse: int,
 ):
     """Row j of the system (diagonal block, the block coupling it to row j + 1, right-hand
-    side), exactly as ``solve_rods`` builds it, and the Jacobian pieces of the update."""
+    side), exactly as ``solve_rods`` builds it, and the Jacobian pieces of the update;
+    ``want_inverse``: also the diagonal block's inverse (PCR's first level needs it)."""
     tid = wp.tid()
     e, d, j = segment_owner(layout, dev, tid)
     if skip_segment(params, fault, e, d, phase):
@@ -155,7 +157,8 @@ def assemble_blocks(
                         cur.bb * wt_k * wp.transpose(nxt.ba))
     diag[tid] = a_jj
     upper[tid] = u_j
-    diag_inv[tid] = inverse66_d(a_jj)
+    if want_inverse != 0:
+        diag_inv[tid] = inverse66_d(a_jj)
     jac_s[tid] = cur.js
     jac_ba[tid] = cur.ba
     jac_bb[tid] = cur.bb
@@ -245,6 +248,56 @@ def pcr_finish(
     dl = binv_in[tid] * d_in[tid]
     dlam[tid] = dl
     lam[tid] = lam[tid] + dl
+
+
+@wp.kernel
+def thomas_blocks(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    phase: int,
+    diag: wp.array(dtype=wp.spatial_matrixd),
+    upper: wp.array(dtype=wp.spatial_matrixd),
+    rhs: wp.array(dtype=wp.spatial_vectord),
+    scratch_g: wp.array(dtype=wp.spatial_matrixd),
+    dlam: wp.array(dtype=wp.spatial_vectord),
+    lam: wp.array(dtype=wp.spatial_vectord),
+):
+    """The block Thomas elimination alone, one thread per rod, on the rows assemble_blocks
+    stored (the "blocks" rod solver: assembly and update run one thread per segment, only the
+    recurrence stays serial); lambda += dlambda."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if skip_segment(params, fault, e, d, phase):
+        return
+    ns = dev.n_vertices[d] - 1
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
+    g_prev = wp.spatial_matrixd()
+    y_prev = wp.spatial_vectord()
+    u_prev = wp.spatial_matrixd()
+    for j in range(ns):
+        dmat = diag[sb + j]
+        r = rhs[sb + j]
+        if j > 0:
+            dmat = dmat - wp.transpose(u_prev) * g_prev
+            r = r - wp.transpose(u_prev) * y_prev
+        dinv = inverse66_d(dmat)
+        u_j = upper[sb + j]
+        g_prev = dinv * u_j
+        y_prev = dinv * r
+        u_prev = u_j
+        scratch_g[sb + j] = g_prev
+        dlam[sb + j] = y_prev
+    dl_next = dlam[sb + ns - 1]
+    lam[sb + ns - 1] = lam[sb + ns - 1] + dl_next
+    for jj in range(ns - 1):
+        j = ns - 2 - jj
+        dl = dlam[sb + j] - scratch_g[sb + j] * dl_next
+        dlam[sb + j] = dl
+        lam[sb + j] = lam[sb + j] + dl
+        dl_next = dl
 
 
 @wp.kernel

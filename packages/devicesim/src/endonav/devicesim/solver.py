@@ -49,17 +49,19 @@ class SolverConfig:
     # s: after a reset a rod's rest shape moves from the shape it was laid in to its own over
     # this time (relax_envs; a laid rod springing back in one substep tore segments: README)
     shape_relax_time: float = 0.5
-    # the per-rod linear solve: "thomas" (one thread per rod, O(N): best for large batches and
-    # on the CPU), "pcr" (parallel cyclic reduction, one thread per segment, O(N log N): lower
-    # latency while the batch leaves the GPU idle; rod_parallel.py) or "auto" (pcr on a CUDA
-    # device with at most pcr_max_envs environments, else thomas). Same results to round-off.
+    # the per-rod linear solve: "thomas" (one thread per rod assembles, eliminates and applies,
+    # O(N): best on the CPU), "pcr" (parallel cyclic reduction, one thread per segment,
+    # O(N log N): lower latency while the batch leaves the GPU idle; rod_parallel.py),
+    # "blocks" (assembly and update one thread per segment, only the Thomas recurrence one
+    # thread per rod) or "auto" (pcr on a CUDA device with at most pcr_max_envs environments,
+    # else thomas). Same results to round-off (tested).
     rod_solver: str = "auto"
     pcr_max_envs: int = 1024  # H100: pcr 1.3x (wire) and 1.05x (pair) faster at 1024 envs
 
     def __post_init__(self) -> None:
-        if self.rod_solver not in ("auto", "thomas", "pcr"):
+        if self.rod_solver not in ("auto", "thomas", "pcr", "blocks"):
             raise ValueError(f"SolverConfig: rod_solver = {self.rod_solver!r} must be 'auto', "
-                             "'thomas' or 'pcr'")
+                             "'thomas', 'pcr' or 'blocks'")
         if int(self.pcr_max_envs) < 0:
             raise ValueError("SolverConfig: pcr_max_envs must be >= 0")
         for key in ("substeps", "iterations"):
@@ -101,15 +103,17 @@ class SolverCosseratDirect:
         if self.rod_solver == "auto":
             gpu = wp.get_device(m.device).is_cuda
             self.rod_solver = "pcr" if gpu and m.n_envs <= cfg.pcr_max_envs else "thomas"
-        if self.rod_solver == "pcr":
+        if self.rod_solver in ("pcr", "blocks"):
             self._pcr_levels = max(1, math.ceil(math.log2(
                 max(dv.n_vertices - 1 for dv in m.devices))))
             with wp.ScopedDevice(m.device):
-                self._pcr = [
-                    tuple(wp.zeros(ns, dtype=t) for t in (
-                        wp.spatial_matrixd, wp.spatial_matrixd, wp.spatial_matrixd,
-                        wp.spatial_vectord, wp.spatial_matrixd))  # A, B, C, D, B^-1
-                    for _ in range(2)]
+                # two sets (ping-pong) of A, B, C, D, B^-1; "blocks" uses B, C, D of the first
+                kinds = (wp.spatial_matrixd, wp.spatial_matrixd, wp.spatial_matrixd,
+                         wp.spatial_vectord, wp.spatial_matrixd)
+                used = ((lambda k, t: True) if self.rod_solver == "pcr"
+                        else (lambda k, t: k == 0 and t in (1, 2, 3)))
+                self._pcr = [tuple(wp.zeros(ns if used(k, t) else 1, dtype=kind)
+                                   for t, kind in enumerate(kinds)) for k in range(2)]
                 self._jac = (wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.mat33d),
                              wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.float64))
         self._params_dt = None
@@ -221,18 +225,23 @@ class SolverCosseratDirect:
         n_seg = m.n_envs * m.segments_per_env
         sets, jac = self._pcr, self._jac
         a0, b0, c0, d0, binv0 = sets[0]
+        pcr = self.rod_solver == "pcr"
         launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
             s.material_coords, s.positions, s.orientations, self._lam, self._contact_normal,
             s.inserted_length, self._slaved, s.tip_shape, s.laid_rest, phase,
-            b0, c0, d0, binv0, *jac])
-        for level in range(self._pcr_levels):
-            launch(rp.pcr_level, n_seg, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, phase, 1 << level, int(level == 0),
-                *sets[level % 2], *sets[(level + 1) % 2]])
-        last = sets[self._pcr_levels % 2]
-        launch(rp.pcr_finish, n_seg, device=dev, inputs=[
-            m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y, self._lam])
+            b0, c0, d0, binv0, *jac, int(pcr)])
+        if pcr:
+            for level in range(self._pcr_levels):
+                launch(rp.pcr_level, n_seg, device=dev, inputs=[
+                    m.layout, m.dev, p, s.fault, phase, 1 << level, int(level == 0),
+                    *sets[level % 2], *sets[(level + 1) % 2]])
+            last = sets[self._pcr_levels % 2]
+            launch(rp.pcr_finish, n_seg, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y, self._lam])
+        else:
+            launch(rp.thomas_blocks, m.n_envs * m.n_devices, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y, self._lam])
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
             s.orientations, self._lam, self._contact_normal, self._slaved, phase, self._y,

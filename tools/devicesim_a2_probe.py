@@ -1,6 +1,6 @@
 """A2L / A2R probe: why the scripted policy never gets past the left subclavian (LSA).
 
-    timeout 1800 python docs/devicesim/a2_lsa_probe.py [--steps 150] [--json docs/devicesim/a2_lsa_probe.json]
+    timeout 1800 python tools/devicesim_a2_probe.py [--steps 150] [--json docs/devicesim/a2_lsa_probe.json]
 
 Runs each variant below on Train10-Test0 test patients 001-004 (one sub-environment each,
 A2L; the baseline also A2R) for --steps steps and records, per patient, how every episode ended
