@@ -42,6 +42,8 @@ def main(argv=None):
     ap.add_argument("--damping", type=float, default=None, help="1/s, linear (SolverConfig)")
     ap.add_argument("--max-stretch", type=float, default=None,
                     help="segment length / rest length that flags a fault (SolverConfig)")
+    ap.add_argument("--length-passes", type=int, default=None,
+                    help="SolverConfig.length_passes (pairs of segment-length passes)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -56,7 +58,9 @@ def main(argv=None):
                           damping=base.damping if args.damping is None else args.damping,
                           angular_damping=max(base.angular_damping, args.damping or 0.0),
                           max_stretch=(base.max_stretch if args.max_stretch is None
-                                       else args.max_stretch))
+                                       else args.max_stretch),
+                          length_passes=(base.length_passes if args.length_passes is None
+                                         else args.length_passes))
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
                   max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)

@@ -40,7 +40,7 @@ _PATIENTS: dict = {}
 
 
 def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0,
-          rod_solver="auto"):
+          rod_solver="auto", length_passes=None):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -86,8 +86,9 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
         tiled = np.tile(a.reshape(pool, per, *a.shape[1:]), (reps,) + (1,) * (a.ndim))
         getattr(state, name).assign(tiled[:n_envs].reshape(n_envs * per, *a.shape[1:]))
     relax_envs(model, state)
+    extra = {} if length_passes is None else {"length_passes": length_passes}
     solver = SolverCosseratDirect(model, SolverConfig(
-        rod_solver=rod_solver,
+        rod_solver=rod_solver, **extra,
         **{k: v for k, v in (("substeps", substeps), ("iterations", iterations)) if v}))
     control = model.control()
     control.translation_speed.assign(rng.uniform(-40.0, 40.0, n_envs * nd).astype(np.float32))
@@ -97,13 +98,14 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
 
 
 def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64,
-        rod_solver="auto"):
+        rod_solver="auto", length_passes=None):
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
         free0 = wp.get_mempool_used_mem_current(dev) if wp.is_mempool_enabled(dev) else 0
     model, solver, state, control = build(n_envs, device, devices, patients, substeps,
-                                          iterations, pool, rod_solver=rod_solver)
+                                          iterations, pool, rod_solver=rod_solver,
+                                          length_passes=length_passes)
     graph = None
     if dev.is_cuda:
         graph = solver.capture_graph(state, control)
@@ -148,6 +150,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     ap.add_argument("--pool", type=int, default=64, help="distinct episode starts")
     ap.add_argument("--kernels", action="store_true")
+    ap.add_argument("--length-passes", type=int, default=None,
+                    help="SolverConfig.length_passes (default: its default)")
     ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr", "blocks"], default="auto",
                     help="SolverConfig.rod_solver (auto: pcr on a GPU up to pcr_max_envs)")
     ap.add_argument("--out", default=None)
@@ -158,7 +162,7 @@ def main(argv=None):
     for n in args.envs:
         row = run(n, args.device, args.devices, list(range(args.patients)), args.steps,
                   args.substeps, args.iterations, args.kernels and n == max(args.envs),
-                  args.pool, args.rod_solver)
+                  args.pool, args.rod_solver, args.length_passes)
         rows.append(row)
         print(f"{n:6d} envs  {row['rod_solver']:6s} {row['control_steps_per_s']:12.1f} "
               f"control steps/s  {1e3 * row['seconds'] / row['steps']:8.2f} ms/step  "

@@ -9,7 +9,7 @@ import pytest
 
 from endonav.devicesim.soak import load_trees, soak
 
-TOLERANCE_MM = 0.2  # vertex beyond its device radius, brute-force distance (measured 0.10)
+TOLERANCE_MM = 0.2  # vertex beyond its device radius, brute-force distance (measured 0.086)
 
 
 @pytest.fixture(scope="module")
@@ -18,8 +18,8 @@ def trees():
 
 
 @pytest.mark.parametrize("devices, steps, max_faults", [
-    ("wire", 800, 8),            # 2400 env-steps; measured 5
-    ("wire+catheter", 300, 10),  # 900 env-steps; measured 6
+    ("wire", 800, 4),            # 2400 env-steps; measured 1 (5 before the length limits)
+    ("wire+catheter", 300, 8),   # 900 env-steps; measured 4 (6 before)
 ])
 def test_random_soak_stays_in_the_lumen_and_finite(trees, devices, steps, max_faults):
     lines = []

@@ -339,3 +339,47 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
     assert SolverCosseratDirect(b.finalize("cpu")).rod_solver == "thomas"
     with pytest.raises(ValueError, match="rod_solver"):
         SolverConfig(rod_solver="cholesky")
+
+
+def test_length_passes_restore_a_segment_the_wall_projection_stretched():
+    """contact_kernels.restore_lengths (SolverConfig.length_passes): a wire's tip vertex moved
+    sideways by 0.6 mm (its 0.5 mm segment stretched 2.3x, as a lone wall projection can leave
+    it) comes back to the +-5% band (contact_kernels.LENGTH_BAND; the rod solve does the
+    rest) after 3 symmetric Gauss-Seidel sweeps; the pinned
+    proximal vertex does not move; a vertex touching the wall (normal +y) is never moved
+    further into it (+y), while it may slide and move away."""
+    from endonav.devicesim import contact_kernels as ck
+
+    pts, radii = bend_tube()
+    b = ModelBuilder([GUIDEWIRE_0035])
+    b.add_envs([b.add_vasculature(TubeSet.from_polyline(pts, radii))])
+    model = b.finalize("cpu")
+    state = model.state()
+    reset_envs(model, state, inserted_length=[30.0])
+    x0 = state.positions.numpy().copy()
+    u = state.material_coords.numpy()
+    rest = np.diff(u)
+    nv = len(x0)
+    for touching in (False, True):
+        x = x0.copy()
+        x[0] += np.array([0.0, 0.6, 0.0], np.float32)
+        assert np.linalg.norm(x[1] - x[0]) / rest[0] > 2.0
+        normal = np.zeros((nv, 3), np.float32)
+        if touching:
+            normal[1] = (0.0, 1.0, 0.0)  # vertex 1 rests on a wall above it
+        pos = wp.array(x, dtype=wp.vec3)
+        args = [model.layout, model.dev, state.fault, state.material_coords,
+                wp.zeros(nv, dtype=wp.int32), wp.zeros(nv, dtype=wp.vec4),
+                wp.array(normal, dtype=wp.vec3), pos, 1, wp.zeros(nv, dtype=wp.int32)]
+        ys = [x[1, 1]]
+        for _ in range(3):  # SolverConfig.length_passes = 3, one sweep pair at a time
+            wp.launch(ck.restore_lengths, 1, inputs=args)
+            ys.append(pos.numpy()[1, 1])
+        out = pos.numpy()
+        lengths = np.linalg.norm(np.diff(out, axis=0), axis=1)
+        assert np.abs(lengths / rest - 1.0).max() < 0.06
+        assert np.array_equal(out[-1], x0[-1])
+        if touching:
+            assert max(ys) <= ys[0] + 1e-6  # vertex 1 never moved towards its wall
+        else:
+            assert ys[-1] > ys[0] + 1e-3  # free, it is pulled towards the displaced tip

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from endonav.devicesim.rod_kernels import Devices, Layout
+from endonav.devicesim.rod_kernels import Devices, Layout, vertex_mass
 
 DEEP_INSIDE = -1
 CONTACT_SKIN = wp.constant(0.02)  # mm: a vertex this close to the wall counts as touching
@@ -120,6 +120,7 @@ def find_contacts(
     segment_plane: wp.array(dtype=wp.vec4),
     contact_normal: wp.array(dtype=wp.vec3),
     refresh: int,
+    moved: wp.array(dtype=wp.int32),
 ):
     """Contact generation, once per substep from the positions at its start: every vertex and
     every segment midpoint within ``CONTACT_RANGE`` of the wall gets the wall's tangent plane
@@ -137,10 +138,17 @@ def find_contacts(
     a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
     springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
     was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
-    a fault). A plane is otherwise kept."""
+    a fault). A plane is otherwise kept. ``refresh`` = 2 does the same for the points that
+    restore_lengths moved (``moved``: a vertex, and the midpoint of a segment with a moved end)
+    and skips the rest.
+    """
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     g = walls.env_vasculature[e]
+    if refresh == 2:
+        # vertex tid's plane and its segment's (tid, tid + 1) midpoint plane
+        if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
+            return
     has_vertex_plane = False
     has_segment_plane = False
     if refresh == 0:
@@ -334,3 +342,94 @@ def carry_inner(
         km = segment_at(u, ob, no, um)
         turn = rotation[e * layout.n_devices + inner] - rotation[e * layout.n_devices + outer]
         q[sib + i] = q[sob + km] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), turn)
+
+
+LENGTH_BAND = wp.constant(0.05)  # restore_lengths leaves strains within +-5% to the rod solve
+
+
+@wp.func
+def _length_move(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
+                 slaved: wp.array(dtype=wp.int32), vertex_plane: wp.array(dtype=wp.vec4),
+                 contact_normal: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3),
+                 corr: wp.vec3):
+    """Move vertex i by ``corr``, but not into the wall it touches and not out of its plane."""
+    nrm = contact_normal[vb + i]
+    c = corr
+    if wp.length_sq(nrm) > 0.5:
+        c = c - wp.max(wp.dot(c, nrm), 0.0) * nrm
+    q = x[vb + i] + c
+    pl = vertex_plane[vb + i]
+    pn = wp.vec3(pl[0], pl[1], pl[2])
+    if wp.length_sq(pn) > 0.5:
+        depth = wp.dot(pn, q) - pl[3]
+        if depth > 0.0:
+            q = q - depth * pn
+    x[vb + i] = q
+
+
+@wp.func
+def _inv_mass_free(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
+                   slaved: wp.array(dtype=wp.int32)):
+    if i >= n - 1 or slaved[vb + i] != 0:
+        return 0.0
+    return 1.0 / vertex_mass(dev, d, u, vb, i, n)
+
+
+@wp.kernel
+def restore_lengths(
+    layout: Layout,
+    dev: Devices,
+    fault: wp.array(dtype=wp.int32),
+    u: wp.array(dtype=float),
+    slaved: wp.array(dtype=wp.int32),
+    vertex_plane: wp.array(dtype=wp.vec4),
+    contact_normal: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
+    passes: int,
+    moved: wp.array(dtype=wp.int32),
+):
+    """Segment-length limits after the wall projection (one thread per rod, ``passes``
+    symmetric Gauss-Seidel sweeps, tip to hub and back; PBD, mass-weighted). The projection
+    moves each vertex on its own and can leave a tip segment several times (or a fraction of)
+    its rest length for a substep; a segment strained beyond +-LENGTH_BAND is pulled back to
+    the band, one inside it is left to the rod solve. A vertex touching the wall may move away
+    from it and along it, not into it, and no vertex leaves its contact plane; the pinned
+    proximal vertex and carried (slaved) vertices stay."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if fault[e] != 0:
+        return
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    for i in range(n):
+        moved[vb + i] = 0
+    for _ in range(passes):
+        changed = int(0)
+        for sweep in range(2):
+            for k in range(n - 1):
+                j = k
+                if sweep == 1:
+                    j = n - 2 - k
+                rest = u[vb + j + 1] - u[vb + j]
+                delta = x[vb + j] - x[vb + j + 1]
+                length = wp.length(delta)
+                excess = float(0.0)
+                if length > (1.0 + LENGTH_BAND) * rest:
+                    excess = length - (1.0 + LENGTH_BAND) * rest
+                if length < (1.0 - LENGTH_BAND) * rest:
+                    excess = length - (1.0 - LENGTH_BAND) * rest
+                if excess != 0.0 and length > 1.0e-9:
+                    w_a = _inv_mass_free(dev, d, u, vb, j, n, slaved)
+                    w_b = _inv_mass_free(dev, d, u, vb, j + 1, n, slaved)
+                    if w_a + w_b > 0.0:
+                        moved[vb + j] = 1
+                        moved[vb + j + 1] = 1
+                        changed = 1
+                        g = (excess / (length * (w_a + w_b))) * delta
+                        _length_move(dev, d, u, vb, j, n, slaved, vertex_plane,
+                                     contact_normal, x, -w_a * g)
+                        _length_move(dev, d, u, vb, j + 1, n, slaved, vertex_plane,
+                                     contact_normal, x, w_b * g)
+        if changed == 0:
+            break  # every segment within the band: nothing for the other passes to do

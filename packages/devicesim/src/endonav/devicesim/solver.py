@@ -56,12 +56,20 @@ class SolverConfig:
     # thread per rod) or "auto" (pcr on a CUDA device with at most pcr_max_envs environments,
     # else thomas). Same results to round-off (tested).
     rod_solver: str = "auto"
+    # symmetric Gauss-Seidel sweeps of segment-length limits (+-5%) after the last wall
+    # projection of each substep, then one more projection (contact_kernels.restore_lengths;
+    # 0: none). The projection moves vertices one by one and left tip segments up to 3x (or
+    # 0.36x) their length for a substep; 3 took the soak's wire faults from 5 to 1 per 2400
+    # env-steps (README, Soak)
+    length_passes: int = 3
     pcr_max_envs: int = 1024  # H100: pcr 1.3x (wire) and 1.05x (pair) faster at 1024 envs
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks"):
             raise ValueError(f"SolverConfig: rod_solver = {self.rod_solver!r} must be 'auto', "
                              "'thomas', 'pcr' or 'blocks'")
+        if int(self.length_passes) < 0:
+            raise ValueError("SolverConfig: length_passes must be >= 0")
         if int(self.pcr_max_envs) < 0:
             raise ValueError("SolverConfig: pcr_max_envs must be >= 0")
         for key in ("substeps", "iterations"):
@@ -90,6 +98,7 @@ class SolverCosseratDirect:
             self._q = wp.zeros(ns, dtype=wp.quat)
             self._w = wp.zeros(ns, dtype=wp.vec3)
             self._x_prev = wp.zeros(nv, dtype=wp.vec3)
+            self._moved = wp.zeros(nv, dtype=wp.int32)  # restore_lengths -> find_contacts
             self._q_prev = wp.zeros(ns, dtype=wp.quat)
             self._lam = wp.zeros(ns, dtype=wp.spatial_vectord)
             self._g = wp.zeros(ns, dtype=wp.spatial_matrixd)
@@ -187,7 +196,7 @@ class SolverCosseratDirect:
         if walled:
             launch(ck.find_contacts, n_vert, device=dev, inputs=[
                 m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
-                self._segment_plane, self._contact_normal, 0])
+                self._segment_plane, self._contact_normal, 0, self._moved])
         self._carry_inner(s, launch)
         phases = (0,) if m.coaxial is None else (1, 2)
         for _ in range(self.config.iterations):
@@ -196,20 +205,34 @@ class SolverCosseratDirect:
                 if phase == 1:
                     self._carry_inner(s, launch)  # the catheter moved: carry the wire with it
             if walled:
-                launch(ck.find_contacts, n_vert, device=dev, inputs=[
-                    m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
-                    self._segment_plane, self._contact_normal, 1])
-                launch(ck.contain_vertices, n_vert, device=dev, inputs=[
-                    m.layout, m.dev, s.fault, m.friction, self._vertex_plane,
-                    self._x_prev, s.positions, self._contact_normal])
-                for parity in (0, 1):
-                    launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
-                        m.layout, m.dev, s.fault, parity, self._segment_plane,
-                        s.positions, self._contact_normal])
+                self._contain(s, launch)
+            self._carry_inner(s, launch)
+        if walled and self.config.length_passes > 0:
+            launch(ck.restore_lengths, n_rods, device=dev, inputs=[
+                m.layout, m.dev, s.fault, s.material_coords, self._slaved, self._vertex_plane,
+                self._contact_normal, s.positions, int(self.config.length_passes),
+                self._moved])
+            self._contain(s, launch, refresh=2)  # planes of the points it moved
             self._carry_inner(s, launch)
         launch(rk.update_velocities, n_vert, device=dev, inputs=[
             m.layout, m.dev, p, s.positions, self._x_prev, s.orientations, self._q_prev,
             s.material_coords, s.velocities, s.angular_velocities, s.fault])
+
+    def _contain(self, s: State, launch, refresh: int = 1) -> None:
+        """Contact planes at the current positions (``refresh`` 2: only where restore_lengths
+        moved points), then vertices and segment midpoints back inside them (with friction)."""
+        m = self.model
+        n_vert, dev = m.n_envs * m.vertices_per_env, m.device
+        launch(ck.find_contacts, n_vert, device=dev, inputs=[
+            m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
+            self._segment_plane, self._contact_normal, refresh, self._moved])
+        launch(ck.contain_vertices, n_vert, device=dev, inputs=[
+            m.layout, m.dev, s.fault, m.friction, self._vertex_plane, self._x_prev,
+            s.positions, self._contact_normal])
+        for parity in (0, 1):
+            launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
+                m.layout, m.dev, s.fault, parity, self._segment_plane, s.positions,
+                self._contact_normal])
 
     def _solve_rods(self, s: State, p, phase: int, launch) -> None:
         """One XPBD iteration of every rod of ``phase``: the Thomas kernel, or the PCR chain."""
