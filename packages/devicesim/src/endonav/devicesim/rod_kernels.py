@@ -559,6 +559,85 @@ def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int
     return w * (wp.identity(n=3, dtype=wp.float64) - F64(beta) * wp.outer(nrm, nrm))
 
 
+@wp.func
+def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
+                 q: wp.array(dtype=wp.quat), u: wp.array(dtype=float),
+                 lam: wp.array(dtype=wp.spatial_vectord),
+                 contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                 laid: wp.array(dtype=wp.quat), vb: int, sb: int, j: int, n: int,
+                 pin_q: wp.quat, l_in: float, l_out: float, shape: float, inner_shape: float,
+                 cur: BlockJacobian):
+    """Row j of the rod's system from its Jacobians ``cur``: the 6x6 diagonal block, the
+    right-hand side, the block coupling it to row j + 1 (zero for the last row) and row
+    j + 1's Jacobians (``cur`` again for the last row). Shared by the Thomas kernel and the
+    one-thread-per-segment assembly (rod_parallel.py)."""
+    ns = n - 1
+    beta = params.contact_filter
+    eye = wp.identity(n=3, dtype=wp.float64)
+    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
+    wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
+    w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta, slaved,
+                       carried_mass_factor(dev, params, d, u[vb + j], l_in, l_out))
+    w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta, slaved,
+                       carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
+    ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
+        + cur.js * wt_j * wp.transpose(cur.js)
+    sbm = cur.js * wt_j * wp.transpose(cur.ba)
+    bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
+        + wp.diag(cur.alpha_b)
+    a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
+    lam_j = lam[sb + j]
+    b_j = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
+                   -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
+    u_j = wp.spatial_matrixd()
+    nxt = cur
+    if j + 1 < ns:
+        nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid)
+        u_j = block66_d((-cur.inv_l * nxt.inv_l) * w_k, wp.mat33d(),
+                        cur.bb * wt_k * wp.transpose(nxt.js),
+                        cur.bb * wt_k * wp.transpose(nxt.ba))
+    return a_jj, b_j, u_j, nxt
+
+
+@wp.func
+def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
+              x: wp.array(dtype=wp.vec3), q: wp.array(dtype=wp.quat),
+              contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+              vb: int, sb: int, j: int, n: int, l_in: float, l_out: float,
+              inv_l: wp.float64, js: wp.mat33d, ba: wp.mat33d, dl: wp.spatial_vectord,
+              lam_s: wp.vec3d, inv_l_prev: wp.float64, dls_prev: wp.vec3d,
+              dlb_prev: wp.vec3d, lam_s_prev: wp.vec3d, bb_prev: wp.mat33d):
+    """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, from row
+    j's Jacobians and solution and row j - 1's (zeros for j = 0), with the wall's hold and
+    release (the normal frozen as in the solve; the active set changes for the next
+    iteration only). ``lam_s``: the updated stretch multiplier of row j."""
+    beta = params.contact_filter
+    dls = top3_d(dl)
+    dlb = bottom3_d(dl)
+    # unconstrained update of vertex j, then the wall's part of it
+    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
+        dev, params, d, u[vb + j], l_in, l_out))
+    if slaved[vb + j] != 0:
+        w_free = D0
+    nrm = wp.vec3d(contact_normal[vb + j])
+    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
+    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
+        force = inv_l * lam_s - inv_l_prev * lam_s_prev
+        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
+        # friction takes its limit from the wall's projection alone (contain_vertices):
+        # counting either the normal displacement held back here or w lambda_n (the rod's
+        # force as a free-substep displacement, huge for a quasi-static rod) pinned resting
+        # shafts (README, Wall)
+        if wp.dot(nrm, force) <= D0:
+            contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
+    x[vb + j] = x[vb + j] + wp.vec3(dx)
+    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
+    dth = wt_j * (wp.transpose(js) * dls + wp.transpose(ba) * dlb
+                  + wp.transpose(bb_prev) * dlb_prev)
+    q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))
+
+
 @wp.kernel
 def solve_rods(
     layout: Layout,
@@ -596,9 +675,6 @@ def solve_rods(
     ns = n - 1
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
-    beta = params.contact_filter
-    eye = wp.identity(n=3, dtype=wp.float64)
-    zero3 = wp.mat33d()
     pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
     l_in = float(0.0)
     l_out = float(0.0)
@@ -611,34 +687,13 @@ def solve_rods(
 
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
                          shape, inner_shape, laid_rest)
-    nxt = cur
     g_prev = wp.spatial_matrixd()
     y_prev = wp.spatial_vectord()
     u_prev = wp.spatial_matrixd()  # U_{j-1}
     for j in range(ns):
-        wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
-        wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
-        w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta, slaved,
-                           carried_mass_factor(dev, params, d, u[vb + j], l_in, l_out))
-        w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta, slaved,
-                           carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
-        ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
-            + cur.js * wt_j * wp.transpose(cur.js)
-        sbm = cur.js * wt_j * wp.transpose(cur.ba)
-        bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
-            + wp.diag(cur.alpha_b)
-        a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
-        lam_j = lam[sb + j]
-        b_j = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
-                       -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
-        u_j = wp.spatial_matrixd()
-        if j + 1 < ns:
-            nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in,
-                                 l_out, shape, inner_shape, laid_rest)
-            ul = (-cur.inv_l * nxt.inv_l) * w_k
-            ll = cur.bb * wt_k * wp.transpose(nxt.js)
-            lr = cur.bb * wt_k * wp.transpose(nxt.ba)
-            u_j = block66_d(ul, zero3, ll, lr)
+        a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
+                                           slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
+                                           l_out, shape, inner_shape, cur)
         dmat = a_jj
         rhs = b_j
         if j > 0:
@@ -672,39 +727,14 @@ def solve_rods(
                             shape, inner_shape, laid_rest)
         dl = scratch_y[sb + j]
         lam[sb + j] = lam[sb + j] + dl
-        dls = top3_d(dl)
-        dlb = bottom3_d(dl)
-        if j < n - 1:
-            # unconstrained update of vertex j, then the wall's part of it (normal frozen)
-            w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
-                dev, params, d, u[vb + j], l_in, l_out))
-            if slaved[vb + j] != 0:
-                w_free = D0
-            nrm = wp.vec3d(contact_normal[vb + j])
-            held = beta > 0.0 and wp.length_sq(nrm) > D_HALF
-            dx = w_free * (bj.inv_l * dls - inv_l_prev * dls_prev)
-            if held:
-                lam_j = lam[sb + j]
-                force = bj.inv_l * top3_d(lam_j) - inv_l_prev * lam_s_prev
-                # dlambda was solved with the normal frozen: apply it so (consistently); the
-                # active set changes for the next iteration only
-                into = wp.dot(nrm, dx)
-                dx = dx - F64(beta) * into * nrm
-                # friction takes its limit from the wall's projection alone (contain_vertices):
-                # counting either the normal displacement held back here or w lambda_n (the
-                # rod's force as a free-substep displacement, huge for a quasi-static rod)
-                # pinned resting shafts (README, Wall)
-                if wp.dot(nrm, force) <= D0:
-                    contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
-            x[vb + j] = x[vb + j] + wp.vec3(dx)
-        wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
-        dth = wt_j * (wp.transpose(bj.js) * dls + wp.transpose(bj.ba) * dlb
-                      + wp.transpose(bb_prev) * dlb_prev)
-        q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))
+        lam_s = top3_d(lam[sb + j])
+        apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
+                  bj.inv_l, bj.js, bj.ba, dl, lam_s, inv_l_prev, dls_prev, dlb_prev,
+                  lam_s_prev, bb_prev)
         bb_prev = bj.bb
-        dlb_prev = dlb
-        dls_prev = dls
-        lam_s_prev = top3_d(lam[sb + j])
+        dlb_prev = bottom3_d(dl)
+        dls_prev = top3_d(dl)
+        lam_s_prev = lam_s
         inv_l_prev = bj.inv_l
     # the proximal vertex is pinned (inverse mass 0): nothing to apply there
 

@@ -35,23 +35,15 @@ import warp as wp
 
 from endonav.devicesim.rod_kernels import (
     D0,
-    D1,
-    D_HALF,
-    F64,
     Devices,
     Layout,
     Params,
-    block66_d,
+    apply_row,
+    assemble_row,
     block_jacobian,
     bottom3_d,
-    carried_mass_factor,
     inverse66_d,
-    inverse_inertia,
-    inverse_mass,
-    rotate_body,
-    stack6_d,
     top3_d,
-    vertex_mass,
 )
 
 
@@ -116,12 +108,9 @@ def assemble_blocks(
     if skip_segment(params, fault, e, d, phase):
         return
     n = dev.n_vertices[d]
-    ns = n - 1
     rod = e * layout.n_devices + d
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
-    beta = params.contact_filter
-    eye = wp.identity(n=3, dtype=wp.float64)
     pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
     l_in = float(0.0)
     l_out = float(0.0)
@@ -133,28 +122,10 @@ def assemble_blocks(
     shape = tip_shape[rod]
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out, shape,
                          inner_shape, laid_rest)
-    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
-    wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
-    w_j = inverse_mass(dev, d, u, vb, j, n, contact_normal, beta, slaved,
-                       carried_mass_factor(dev, params, d, u[vb + j], l_in, l_out))
-    w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, beta, slaved,
-                       carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
-    ss = (cur.inv_l * cur.inv_l) * (w_j + w_k) + cur.alpha_s * eye \
-        + cur.js * wt_j * wp.transpose(cur.js)
-    sbm = cur.js * wt_j * wp.transpose(cur.ba)
-    bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
-        + wp.diag(cur.alpha_b)
-    a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
-    lam_j = lam[tid]
-    rhs[tid] = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
-                        -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
-    u_j = wp.spatial_matrixd()
-    if j + 1 < ns:
-        nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out,
-                             shape, inner_shape, laid_rest)
-        u_j = block66_d((-cur.inv_l * nxt.inv_l) * w_k, wp.mat33d(),
-                        cur.bb * wt_k * wp.transpose(nxt.js),
-                        cur.bb * wt_k * wp.transpose(nxt.ba))
+    a_jj, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
+                                        laid_rest, vb, sb, j, n, pin_q, l_in, l_out, shape,
+                                        inner_shape, cur)
+    rhs[tid] = b_j
     diag[tid] = a_jj
     upper[tid] = u_j
     if want_inverse != 0:
@@ -328,16 +299,13 @@ def apply_updates(
         return
     n = dev.n_vertices[d]
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
-    beta = params.contact_filter
+    sb = e * layout.segments_per_env + dev.segment_offset[d]
     l_in = float(0.0)
     l_out = float(0.0)
     if params.coax_inner >= 0:
         l_in = inserted[e * layout.n_devices + params.coax_inner]
         l_out = inserted[e * layout.n_devices + params.coax_outer]
     dl = dlam[tid]
-    dls = top3_d(dl)
-    dlb = bottom3_d(dl)
-    inv_l = jac_inv_l[tid]
     inv_l_prev = D0
     dls_prev = wp.vec3d()
     dlb_prev = wp.vec3d()
@@ -349,19 +317,6 @@ def apply_updates(
         dlb_prev = bottom3_d(dlam[tid - 1])
         lam_s_prev = top3_d(lam[tid - 1])
         bb_prev = jac_bb[tid - 1]
-    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
-        dev, params, d, u[vb + j], l_in, l_out))
-    if slaved[vb + j] != 0:
-        w_free = D0
-    nrm = wp.vec3d(contact_normal[vb + j])
-    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
-    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
-        force = inv_l * top3_d(lam[tid]) - inv_l_prev * lam_s_prev
-        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
-        if wp.dot(nrm, force) <= D0:
-            contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
-    x[vb + j] = x[vb + j] + wp.vec3(dx)
-    wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
-    dth = wt_j * (wp.transpose(jac_s[tid]) * dls + wp.transpose(jac_ba[tid]) * dlb
-                  + wp.transpose(bb_prev) * dlb_prev)
-    q[tid] = rotate_body(q[tid], wp.vec3(dth))
+    apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
+              jac_inv_l[tid], jac_s[tid], jac_ba[tid], dl, top3_d(lam[tid]), inv_l_prev,
+              dls_prev, dlb_prev, lam_s_prev, bb_prev)
