@@ -5,7 +5,10 @@ Per substep (each line one kernel launch over all environments):
                            new inserted length (densest at the tips)
   2. predict               explicit prediction of positions and orientations, damping
   3. repeat ``iterations`` times:
-       solve_rods          direct block-tridiagonal XPBD solve of each rod
+       solve_rods          direct block-tridiagonal XPBD solve of each rod (or, with
+                           SolverConfig.rod_solver "pcr"/"blocks", rod_parallel's
+                           assemble_blocks, pcr_level x ceil(log2 N) or thomas_blocks,
+                           pcr_finish, apply_updates)
        find_contacts       planes for points that came near the wall during the solve
        contain_vertices    vessel wall + Coulomb friction
        contain_midpoints   (even, odd) segments may not cut the wall either
@@ -13,7 +16,10 @@ Per substep (each line one kernel launch over all environments):
        the wire's free part)
        carry_inner         the wire inside the catheter rides on its centreline (one
                            combined rod there; also once before the first iteration)
-  4. update_velocities     v = dx / dt, omega from dq; fault flags
+  4. restore_lengths       (length_passes > 0) segment-length limits one thread per rod,
+                           then find_contacts (only the moved points), contain_vertices,
+                           contain_midpoints, carry_inner again
+  5. update_velocities     v = dx / dt, omega from dq; fault flags
 
 The launch sequence is fixed, so ``capture_graph`` can record a whole control step.
 """
