@@ -560,6 +560,24 @@ def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int
 
 
 @wp.func
+def rod_context(layout: Layout, params: Params, insertion_frame: wp.array(dtype=wp.quat),
+                rotation: wp.array(dtype=float), inserted: wp.array(dtype=float),
+                tip_shape: wp.array(dtype=float), e: int, rod: int):
+    """What a rod's rows need besides its own arrays: the clamp frame at the insertion point
+    (turned by the hub rotation), the inner and outer device's inserted lengths (0 without a
+    coaxial pair), the rod's and the inner device's tip-shape ramps."""
+    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
+    l_in = float(0.0)
+    l_out = float(0.0)
+    inner_shape = float(1.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
+        inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
+    return pin_q, l_in, l_out, tip_shape[rod], inner_shape
+
+
+@wp.func
 def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
                  q: wp.array(dtype=wp.quat), u: wp.array(dtype=float),
                  lam: wp.array(dtype=wp.spatial_vectord),
@@ -675,15 +693,8 @@ def solve_rods(
     ns = n - 1
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
-    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
-    l_in = float(0.0)
-    l_out = float(0.0)
-    shape = tip_shape[rod]
-    inner_shape = float(1.0)
-    if params.coax_inner >= 0:
-        l_in = inserted[e * layout.n_devices + params.coax_inner]
-        l_out = inserted[e * layout.n_devices + params.coax_outer]
-        inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
+    pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
+                                                         rotation, inserted, tip_shape, e, rod)
 
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
                          shape, inner_shape, laid_rest)

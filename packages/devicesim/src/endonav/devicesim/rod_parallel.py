@@ -43,6 +43,7 @@ from endonav.devicesim.rod_kernels import (
     block_jacobian,
     bottom3_d,
     inverse66_d,
+    rod_context,
     top3_d,
 )
 
@@ -111,15 +112,8 @@ def assemble_blocks(
     rod = e * layout.n_devices + d
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
-    pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
-    l_in = float(0.0)
-    l_out = float(0.0)
-    inner_shape = float(1.0)
-    if params.coax_inner >= 0:
-        l_in = inserted[e * layout.n_devices + params.coax_inner]
-        l_out = inserted[e * layout.n_devices + params.coax_outer]
-        inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
-    shape = tip_shape[rod]
+    pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
+                                                         rotation, inserted, tip_shape, e, rod)
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out, shape,
                          inner_shape, laid_rest)
     a_jj, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
