@@ -5,8 +5,9 @@
 # carry: .device/part2 .device/base .whl .cache/taskD_trees.json (synthetic trees for the env)
 # A fresh machine compiles the Warp kernels first (rod_kernels 51 s on an H100): the first part
 # of a session needs the longer limit; later calls on the same warm machine reuse the cache.
-# PARTS: any of "sim env agents" (default: all; all three run past one 600 s command on a cold
-# machine: make two calls, "sim" then "env agents").
+# PARTS: any of "sim env agents" (default: all); SIM_DEVICES: "wire wire+catheter" (default).
+# One 600 s command holds about three sim runs, so on one warm machine make three calls:
+#   PARTS=sim SIM_DEVICES=wire;  PARTS=sim SIM_DEVICES=wire+catheter;  PARTS="env agents"
 set -u
 O=${OUT:-/tmp/gpu-session}
 PARTS=${PARTS:-sim env agents}
@@ -30,7 +31,7 @@ sim() {  # devices solver envs...
     --out "$O/sim_${d/+/_}_$r.json"
 }
 if [[ " $PARTS " == *" sim "* ]]; then
-  for D in wire wire+catheter; do
+  for D in ${SIM_DEVICES:-wire wire+catheter}; do
     sim $D blocks 1024 4096 16384
     sim $D thomas 1 64 256 1024 4096 16384
     sim $D pcr 1 64 256 1024
