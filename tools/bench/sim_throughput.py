@@ -98,7 +98,7 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
 
 
 def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64,
-        rod_solver="auto", length_passes=None):
+        rod_solver="auto", length_passes=None, redraw=0):
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
@@ -106,6 +106,17 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
     model, solver, state, control = build(n_envs, device, devices, patients, substeps,
                                           iterations, pool, rod_solver=rod_solver,
                                           length_passes=length_passes)
+    # --redraw K: a new random action every K steps (like the soak), drawn before the timing
+    # and copied device-to-device inside it; 0 keeps the first action for the whole run
+    draws = []
+    if redraw > 0:
+        rng = np.random.default_rng(1)
+        m = control.translation_speed.shape[0]
+        for _ in range(-(-steps // redraw)):
+            draws.append((
+                wp.array(rng.uniform(-40.0, 40.0, m).astype(np.float32), device=device),
+                wp.array(np.radians(rng.uniform(-180.0, 180.0, m)).astype(np.float32),
+                         device=device)))
     graph = None
     if dev.is_cuda:
         graph = solver.capture_graph(state, control)
@@ -113,7 +124,10 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
         solver.step(state, state, control)
     wp.synchronize_device(dev)
     t0 = time.perf_counter()
-    for _ in range(steps):
+    for k in range(steps):
+        if draws and k % redraw == 0:
+            wp.copy(control.translation_speed, draws[k // redraw][0])
+            wp.copy(control.rotation_speed, draws[k // redraw][1])
         if graph is not None:
             wp.capture_launch(graph)
         else:
@@ -122,6 +136,7 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
     elapsed = time.perf_counter() - t0
     row = {
         "envs": n_envs, "steps": steps, "seconds": elapsed, "rod_solver": solver.rod_solver,
+        "redraw": redraw,
         "control_steps_per_s": n_envs * steps / elapsed,
         "faulty_fraction": float(state.fault.numpy().mean()),
         "mean_inserted_mm": float(state.inserted_length.numpy().mean()),
@@ -150,6 +165,8 @@ def main(argv=None):
     ap.add_argument("--iterations", type=int, default=None, help="default: SolverConfig's")
     ap.add_argument("--pool", type=int, default=64, help="distinct episode starts")
     ap.add_argument("--kernels", action="store_true")
+    ap.add_argument("--redraw", type=int, default=0,
+                    help="new random actions every K steps (0: one action for the whole run)")
     ap.add_argument("--length-passes", type=int, default=None,
                     help="SolverConfig.length_passes (default: its default)")
     ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr", "blocks"], default="auto",
@@ -162,7 +179,7 @@ def main(argv=None):
     for n in args.envs:
         row = run(n, args.device, args.devices, list(range(args.patients)), args.steps,
                   args.substeps, args.iterations, args.kernels and n == max(args.envs),
-                  args.pool, args.rod_solver, args.length_passes)
+                  args.pool, args.rod_solver, args.length_passes, args.redraw)
         rows.append(row)
         print(f"{n:6d} envs  {row['rod_solver']:6s} {row['control_steps_per_s']:12.1f} "
               f"control steps/s  {1e3 * row['seconds'] / row['steps']:8.2f} ms/step  "
