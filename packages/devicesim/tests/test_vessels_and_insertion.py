@@ -146,6 +146,14 @@ def test_bad_input_gets_one_clear_error():
         replace(GUIDEWIRE_0035, young_modulus=float("nan"))
     with pytest.raises(ValueError, match="substeps"):
         SolverConfig(substeps=0)
+    with pytest.raises(ValueError, match="length_passes"):
+        SolverConfig(length_passes=-1)
+    with pytest.raises(ValueError, match="pcr_max_envs"):
+        SolverConfig(pcr_max_envs=-5)
+    with pytest.raises(ValueError, match="guidewire_0035.*invalid soft_tip_scale"):
+        replace(GUIDEWIRE_0035, soft_tip_length=10.0, soft_tip_scale=0.0)
+    with pytest.raises(ValueError, match="invalid soft_tip_ramp"):
+        replace(GUIDEWIRE_0035, soft_tip_ramp=float("nan"))
 
 
 def test_devices_pre_inserted_along_a_centerline_path_lie_in_the_lumen():
