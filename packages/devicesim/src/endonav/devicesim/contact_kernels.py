@@ -348,23 +348,22 @@ LENGTH_BAND = wp.constant(0.05)  # restore_lengths leaves strains within +-5% to
 
 
 @wp.func
-def _length_move(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
-                 slaved: wp.array(dtype=wp.int32), vertex_plane: wp.array(dtype=wp.vec4),
+def _length_move(v: int, vertex_plane: wp.array(dtype=wp.vec4),
                  contact_normal: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3),
                  corr: wp.vec3):
-    """Move vertex i by ``corr``, but not into the wall it touches and not out of its plane."""
-    nrm = contact_normal[vb + i]
+    """Move vertex v by ``corr``, but not into the wall it touches and not out of its plane."""
+    nrm = contact_normal[v]
     c = corr
     if wp.length_sq(nrm) > 0.5:
         c = c - wp.max(wp.dot(c, nrm), 0.0) * nrm
-    q = x[vb + i] + c
-    pl = vertex_plane[vb + i]
+    q = x[v] + c
+    pl = vertex_plane[v]
     pn = wp.vec3(pl[0], pl[1], pl[2])
     if wp.length_sq(pn) > 0.5:
         depth = wp.dot(pn, q) - pl[3]
         if depth > 0.0:
             q = q - depth * pn
-    x[vb + i] = q
+    x[v] = q
 
 
 @wp.func
@@ -427,9 +426,7 @@ def restore_lengths(
                         moved[vb + j + 1] = 1
                         changed = 1
                         g = (excess / (length * (w_a + w_b))) * delta
-                        _length_move(dev, d, u, vb, j, n, slaved, vertex_plane,
-                                     contact_normal, x, -w_a * g)
-                        _length_move(dev, d, u, vb, j + 1, n, slaved, vertex_plane,
-                                     contact_normal, x, w_b * g)
+                        _length_move(vb + j, vertex_plane, contact_normal, x, -w_a * g)
+                        _length_move(vb + j + 1, vertex_plane, contact_normal, x, w_b * g)
         if changed == 0:
             break  # every segment within the band: nothing for the other passes to do
