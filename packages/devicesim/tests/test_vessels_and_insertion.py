@@ -281,21 +281,27 @@ def test_angled_tip_turning_in_a_narrow_bent_tube_stays_in_the_lumen(mu):
     assert abs(state.rotation.numpy()[0] - 20 * np.pi * (1 / 7.5)) < 1e-3
 
 
+def pair_in_bend(config=None):
+    """Two envs of wire + catheter laid 90 / 70 mm into the bend tube, pushed and turned by
+    fixed mixed actions: (model, state, control, solver)."""
+    pts, radii = bend_tube()
+    tube = TubeSet.from_polyline(pts, radii)
+    b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
+    b.add_envs([b.add_vasculature(tube)] * 2)
+    model = b.finalize("cpu")
+    state, control = model.state(), model.control()
+    reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
+    control.translation_speed.assign(np.array([30.0, 20.0, -10.0, 25.0], np.float32))
+    control.rotation_speed.assign(np.array([1.0, -2.0, 3.0, 0.5], np.float32))
+    return model, state, control, SolverCosseratDirect(model, config)
+
+
 def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
     """On the CPU the solver records one substep's launches and replays them; the result is
     the same, bit for bit, as launching every kernel anew (wire + catheter in the bend tube)."""
-    pts, radii = bend_tube()
-    tube = TubeSet.from_polyline(pts, radii)
     out = []
     for replay in (True, False):
-        b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
-        b.add_envs([b.add_vasculature(tube)] * 2)
-        model = b.finalize("cpu")
-        state, control = model.state(), model.control()
-        reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
-        control.translation_speed.assign(np.array([30.0, 20.0, -10.0, 25.0], np.float32))
-        control.rotation_speed.assign(np.array([1.0, -2.0, 3.0, 0.5], np.float32))
-        solver = SolverCosseratDirect(model)
+        model, state, control, solver = pair_in_bend()
         for _ in range(3):
             if replay:
                 solver.step(state, state, control)
@@ -315,18 +321,9 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
     rod) solve the same block-tridiagonal systems: wire + catheter pushed and turned round the
     bend tube for 5 control steps end within float32 round-off of each other (positions ~100
     mm: 1 ulp = 7.6e-6 mm), with the same contacts released and no fault."""
-    pts, radii = bend_tube()
-    tube = TubeSet.from_polyline(pts, radii)
     out = {}
     for mode in ("thomas", "pcr", "blocks"):
-        b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
-        b.add_envs([b.add_vasculature(tube)] * 2)
-        model = b.finalize("cpu")
-        state, control = model.state(), model.control()
-        reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
-        control.translation_speed.assign(np.array([30.0, 20.0, -10.0, 25.0], np.float32))
-        control.rotation_speed.assign(np.array([1.0, -2.0, 3.0, 0.5], np.float32))
-        solver = SolverCosseratDirect(model, SolverConfig(rod_solver=mode))
+        model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode))
         assert solver.rod_solver == mode
         for _ in range(5):
             solver.step(state, state, control)
@@ -343,7 +340,7 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
                               np.linalg.norm(c1, axis=1) > 0.5), mode
     # "auto" keeps the Thomas path on the CPU; a bad name is refused
     b = ModelBuilder([GUIDEWIRE_0035])
-    b.add_envs([b.add_vasculature(tube)])
+    b.add_envs([b.add_vasculature(TubeSet.from_polyline(*bend_tube()))])
     assert SolverCosseratDirect(b.finalize("cpu")).rod_solver == "thomas"
     with pytest.raises(ValueError, match="rod_solver"):
         SolverConfig(rod_solver="cholesky")
