@@ -44,17 +44,15 @@ def main(argv=None) -> int:
     from endonav.devicesim.env import NavConfig, dataset_env
     from endonav.devicesim.solver import SolverConfig
 
-    over = {}
-    for kv in args.solver:
-        key, _, val = kv.partition("=")
-        if key not in SolverConfig.__dataclass_fields__:
-            ap.error(f"--solver {kv}: SolverConfig has no field {key!r}")
-        typ = type(getattr(SolverConfig(), key))
-        over[key] = typ(val)
+    try:
+        solver = SolverConfig.from_overrides(args.solver)
+    except ValueError as exc:
+        ap.error(f"--solver: {exc}")
+    over = {k: getattr(solver, k) for k in (kv.partition("=")[0] for kv in args.solver)}
     n = args.envs
     env = dataset_env(args.dataset, "Train10-Test0", "test", n, "test", 0, "cpu",
                       NavConfig(devices=args.devices, max_steps=args.steps,
-                                solver=SolverConfig(**over)),
+                                solver=solver),
                       configurations=[{"vasculature": args.patient, "task": args.task}] * n)
     names = [nm for g in env.graphs for nm in g.branch_names]
     env.reset(seed=0)

@@ -187,6 +187,12 @@ def test_bad_input_gets_one_clear_error():
         SolverConfig(length_passes=-1)
     with pytest.raises(ValueError, match="pcr_max_envs"):
         SolverConfig(pcr_max_envs=-5)
+    assert SolverConfig.from_overrides(["contact_filter=0.99", "substeps=30"]) == \
+        SolverConfig(contact_filter=0.99, substeps=30)
+    with pytest.raises(ValueError, match="'beta=1' is not KEY=VALUE"):
+        SolverConfig.from_overrides(["beta=1"])
+    with pytest.raises(ValueError, match="substeps = '2.5' is not a int"):
+        SolverConfig.from_overrides(["substeps=2.5"])
     with pytest.raises(ValueError, match="guidewire_0035.*invalid soft_tip_scale"):
         replace(GUIDEWIRE_0035, soft_tip_length=10.0, soft_tip_scale=0.0)
     with pytest.raises(ValueError, match="invalid soft_tip_ramp"):

@@ -19,6 +19,7 @@ patients, ten targets per branch).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -119,6 +120,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="default 450")
     ap.add_argument("--iterations", type=int, default=None,
                     help="solver iterations per substep (default SolverConfig's)")
+    ap.add_argument("--solver", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="SolverConfig overrides, e.g. contact_filter=0.99 substeps=30")
+    ap.add_argument("--tasks", nargs="*", default=None, choices=list(TASKS),
+                    help="only these subtasks (default all five)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -128,17 +133,30 @@ def main(argv=None) -> int:
     from endonav.devicesim.scripted import RandomPolicy, ScriptedPolicy
     from endonav.devicesim.solver import SolverConfig
 
-    solver = SolverConfig() if args.iterations is None else SolverConfig(iterations=args.iterations)
+    overrides = list(args.solver) + ([] if args.iterations is None
+                                     else [f"iterations={args.iterations}"])
+    try:
+        solver = SolverConfig.from_overrides(overrides)
+    except ValueError as exc:
+        ap.error(f"--solver: {exc}")
+    configurations = None
+    if args.tasks:
+        from endonav.vessel_builder.dataset import Dataset
+
+        ids = Dataset.open(args.dataset).split(args.split_name, args.split)
+        configurations = [{"vasculature": p, "task": t} for p in ids for t in args.tasks]
 
     t0 = time.perf_counter()
     env = dataset_env(args.dataset, args.split_name, args.split, args.num_envs,
                       "eval" if args.split == "train" else "test", args.seed, args.device,
-                      NavConfig(devices=args.devices, max_steps=args.max_steps, solver=solver))
+                      NavConfig(devices=args.devices, max_steps=args.max_steps, solver=solver),
+                      configurations=configurations)
     policy = RandomPolicy(args.seed) if args.policy == "random" else ScriptedPolicy()
     result = evaluate(policy, env, args.episodes, args.seed)
     result.update({"policy": args.policy, "split": args.split, "split_name": args.split_name,
                    "dataset": str(args.dataset), "devices": args.devices,
                    "substeps": solver.substeps, "iterations": solver.iterations,
+                   "solver": dataclasses.asdict(solver),
                    "seconds": round(time.perf_counter() - t0, 1),
                    "targets": json.loads(env.targets.to_json())})
     print(format_table(result))

@@ -98,6 +98,25 @@ class SolverConfig:
                              f"max_substep_stretch ({self.max_substep_stretch})")
 
 
+    @classmethod
+    def from_overrides(cls, pairs) -> SolverConfig:
+        """The defaults with ``KEY=VALUE`` strings applied (command lines: ``--solver
+        contact_filter=0.99 substeps=30``); an unknown key or a bad value raises ValueError."""
+        over = {}
+        for kv in pairs or ():
+            key, sep, val = str(kv).partition("=")
+            if not sep or key not in cls.__dataclass_fields__:
+                raise ValueError(f"SolverConfig: {kv!r} is not KEY=VALUE with KEY one of "
+                                 f"{', '.join(cls.__dataclass_fields__)}")
+            typ = type(getattr(cls(), key))
+            try:
+                over[key] = typ(val)
+            except ValueError:
+                raise ValueError(f"SolverConfig: {key} = {val!r} is not a {typ.__name__}") \
+                    from None
+        return cls(**over)
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
