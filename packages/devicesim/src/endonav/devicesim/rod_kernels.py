@@ -643,12 +643,13 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
               contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
               vb: int, sb: int, j: int, n: int, l_in: float, l_out: float,
               inv_l: wp.float64, js: wp.mat33d, ba: wp.mat33d, dl: wp.spatial_vectord,
-              lam_s: wp.vec3d, inv_l_prev: wp.float64, dls_prev: wp.vec3d,
-              dlb_prev: wp.vec3d, lam_s_prev: wp.vec3d, bb_prev: wp.mat33d):
+              inv_l_prev: wp.float64, dls_prev: wp.vec3d, dlb_prev: wp.vec3d,
+              bb_prev: wp.mat33d):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, from row
-    j's Jacobians and solution and row j - 1's (zeros for j = 0), with the wall's hold and
-    release (the normal frozen as in the solve; the active set changes for the next
-    iteration only). ``lam_s``: the updated stretch multiplier of row j."""
+    j's Jacobians and solution and row j - 1's (zeros for j = 0), with the wall's hold (the
+    normal frozen as in the solve). There is no release here: contain_vertices sets every
+    vertex's contact normal before the next solve (a release written here was never read:
+    removing it left runs bit-identical)."""
     beta = params.contact_filter
     dls = top3_d(dl)
     dlb = bottom3_d(dl)
@@ -660,14 +661,7 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     nrm = wp.vec3d(contact_normal[vb + j])
     dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
     if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
-        force = inv_l * lam_s - inv_l_prev * lam_s_prev
         dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
-        # friction takes its limit from the wall's projection alone (contain_vertices):
-        # counting either the normal displacement held back here or w lambda_n (the rod's
-        # force as a free-substep displacement, huge for a quasi-static rod) pinned resting
-        # shafts (README, Wall)
-        if wp.dot(nrm, force) <= D0:
-            contact_normal[vb + j] = wp.vec3(0.0)  # the wall would pull: release
     x[vb + j] = x[vb + j] + wp.vec3(dx)
     wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
     dth = wt_j * (wp.transpose(js) * dls + wp.transpose(ba) * dlb
@@ -750,21 +744,17 @@ def solve_rods(
     bb_prev = wp.mat33d()
     dlb_prev = wp.vec3d()
     dls_prev = wp.vec3d()
-    lam_s_prev = wp.vec3d()
     inv_l_prev = D0
     for j in range(ns):
         bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
                             shape, inner_shape, laid_rest)
         dl = scratch_y[sb + j]
         lam[sb + j] = lam[sb + j] + dl
-        lam_s = top3_d(lam[sb + j])
         apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
-                  bj.inv_l, bj.js, bj.ba, dl, lam_s, inv_l_prev, dls_prev, dlb_prev,
-                  lam_s_prev, bb_prev)
+                  bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev)
         bb_prev = bj.bb
         dlb_prev = bottom3_d(dl)
         dls_prev = top3_d(dl)
-        lam_s_prev = lam_s
         inv_l_prev = bj.inv_l
     # the proximal vertex is pinned (inverse mass 0): nothing to apply there
 

@@ -357,7 +357,6 @@ def apply_updates(
     u: wp.array(dtype=float),
     x: wp.array(dtype=wp.vec3),
     q: wp.array(dtype=wp.quat),
-    lam: wp.array(dtype=wp.spatial_vectord),
     contact_normal: wp.array(dtype=wp.vec3),
     slaved: wp.array(dtype=wp.int32),
     phase: int,
@@ -368,7 +367,7 @@ def apply_updates(
     jac_inv_l: wp.array(dtype=wp.float64),
 ):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, with
-    the wall's hold and release of ``solve_rods`` (the proximal vertex stays pinned)."""
+    the wall's hold of ``solve_rods`` (the proximal vertex stays pinned)."""
     tid = wp.tid()
     e, d, j = segment_owner(layout, dev, tid)
     if skip_segment(params, fault, e, d, phase):
@@ -385,14 +384,12 @@ def apply_updates(
     inv_l_prev = D0
     dls_prev = wp.vec3d()
     dlb_prev = wp.vec3d()
-    lam_s_prev = wp.vec3d()
     bb_prev = wp.mat33d()
     if j > 0:
         inv_l_prev = jac_inv_l[tid - 1]
         dls_prev = top3_d(dlam[tid - 1])
         dlb_prev = bottom3_d(dlam[tid - 1])
-        lam_s_prev = top3_d(lam[tid - 1])
         bb_prev = jac_bb[tid - 1]
     apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
-              jac_inv_l[tid], jac_s[tid], jac_ba[tid], dl, top3_d(lam[tid]), inv_l_prev,
-              dls_prev, dlb_prev, lam_s_prev, bb_prev)
+              jac_inv_l[tid], jac_s[tid], jac_ba[tid], dl, inv_l_prev, dls_prev, dlb_prev,
+              bb_prev)

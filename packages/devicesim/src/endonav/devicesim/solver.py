@@ -317,8 +317,7 @@ class SolverCosseratDirect:
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y, self._lam])
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
-            s.orientations, self._lam, self._contact_normal, self._slaved, phase, self._y,
-            *jac])
+            s.orientations, self._contact_normal, self._slaved, phase, self._y, *jac])
 
     def _carry_inner(self, s: State, launch=wp.launch) -> None:
         m = self.model
