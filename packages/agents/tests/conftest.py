@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 
@@ -43,3 +44,27 @@ def tiny_sac(**kw) -> SACConfig:
         learning_starts=20,
     )
     return SACConfig(**{**base, **kw})
+
+
+def act_side_by_side(normal, fast, keys, steps: int = 3, envs: int = 4, check=None):
+    """Plan with two agents on the same observations and seeds for ``steps`` control steps
+    (the second env restarting an episode after the first step) and assert that they act
+    identically and keep the acting-state fields ``keys`` equal; ``check(step, actions,
+    state)`` adds per-step assertions. Returns both acting states."""
+    sa, sb = normal.new_acting_state(envs), fast.new_acting_state(envs)
+    rng = np.random.default_rng(0)
+    first = np.ones(envs, bool)
+    for step in range(steps):
+        obs = rng.normal(size=(envs, normal.obs_dim))
+        torch.manual_seed(step)
+        a = normal.act(obs, first, sa)
+        torch.manual_seed(step)
+        b = fast.act(obs, first, sb)
+        assert np.array_equal(a, b), step
+        if check is not None:
+            check(step, a, sa)
+        for k in keys:
+            assert torch.equal(getattr(sa, k), getattr(sb, k)), (step, k)
+        first = np.zeros(envs, bool)
+        first[1] = True
+    return sa, sb

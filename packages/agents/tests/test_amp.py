@@ -14,7 +14,7 @@ from endonav.agents.config import TDMPC2Config
 from endonav.agents.tdmpc2 import LOSS_KEYS, TDMPC2
 from endonav.agents.train import Trainer, _parse_overrides
 
-from .conftest import tiny_tdmpc2
+from .conftest import act_side_by_side, tiny_tdmpc2
 from .test_agents import random_buffer
 
 
@@ -105,21 +105,13 @@ def test_amp_off_is_bit_identical_to_the_config_without_the_field():
 def test_bf16_plan_and_graphed_code_agree_and_stay_float32():
     cfg = dict(amp="bf16", adaptive_horizon=True, horizon_max=5, lstm_dim=8, lstm_window=3)
     normal, fast = _agent(**cfg), _agent(graph_code=True, **cfg)
-    sa, sb = normal.new_acting_state(4), fast.new_acting_state(4)
-    rng = np.random.default_rng(0)
-    first = np.ones(4, bool)
-    for step in range(3):
-        obs = rng.normal(size=(4, 3))
-        torch.manual_seed(step)
-        a = normal.act(obs, first, sa)
-        torch.manual_seed(step)
-        b = fast.act(obs, first, sb)
-        assert np.array_equal(a, b), step
+
+    def float32_actions_and_state(step, a, state):
         assert a.dtype == np.float32 and np.isfinite(a).all() and np.abs(a).max() <= 1.0
         for k in ("prev_mean", "sigma_bar"):
-            assert getattr(sa, k).dtype == torch.float32
-            assert torch.equal(getattr(sa, k), getattr(sb, k)), (step, k)
-        first = np.array([False, True, False, False])
+            assert getattr(state, k).dtype == torch.float32, (step, k)
+
+    act_side_by_side(normal, fast, ("prev_mean", "sigma_bar"), check=float32_actions_and_state)
     # the graphed update code computes the eager bf16 update exactly
     ua, ub = _updates(normal, 2), _updates(fast, 2)
     for i in range(2):
@@ -127,7 +119,8 @@ def test_bf16_plan_and_graphed_code_agree_and_stay_float32():
             assert torch.equal(ua[i][k].float(), ub[i][k]), (i, k)
     # the policy prior alone (mpc=False) under autocast too
     prior = _agent(amp="bf16", mpc=False)
-    act = prior.act(rng.normal(size=(2, 3)), np.ones(2, bool), prior.new_acting_state(2))
+    obs = np.random.default_rng(1).normal(size=(2, 3))
+    act = prior.act(obs, np.ones(2, bool), prior.new_acting_state(2))
     assert act.dtype == np.float32 and np.isfinite(act).all()
 
 

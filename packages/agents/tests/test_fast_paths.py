@@ -4,7 +4,6 @@ normal update and plan, and checkpoints load across the speed switches."""
 
 import json
 
-import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -14,7 +13,7 @@ from endonav.agents.planner import sample_categorical
 from endonav.agents.tdmpc2 import LOSS_KEYS, TDMPC2
 from endonav.agents.train import Trainer
 
-from .conftest import tiny_tdmpc2
+from .conftest import act_side_by_side, tiny_tdmpc2
 from .test_agents import random_buffer
 
 
@@ -101,19 +100,7 @@ def test_graphed_update_code_matches_the_normal_update(lstm):
 
 def test_graphed_plan_code_matches_the_normal_plan():
     normal, fast = _agent_pair(adaptive_horizon=True, horizon_max=5, lstm_dim=8, lstm_window=3)
-    sa, sb = normal.new_acting_state(4), fast.new_acting_state(4)
-    rng = np.random.default_rng(0)
-    first = np.ones(4, bool)
-    for step in range(3):
-        obs = rng.normal(size=(4, 3))
-        torch.manual_seed(step)
-        a = normal.act(obs, first, sa)
-        torch.manual_seed(step)
-        b = fast.act(obs, first, sb)
-        assert np.array_equal(a, b), step
-        for k in ("prev_mean", "sigma_bar", "horizon", "last_horizon"):
-            assert torch.equal(getattr(sa, k), getattr(sb, k)), (step, k)
-        first = np.array([False, True, False, False])
+    sa, _ = act_side_by_side(normal, fast, ("prev_mean", "sigma_bar", "horizon", "last_horizon"))
     assert (sa.horizon > 3).any()  # the adaptive horizon was exercised
 
 
