@@ -71,8 +71,8 @@ def test_bf16_update_learns_in_float32_with_bf16_matmuls(cfg, graph_code):
         h.remove()
     assert seen["linear"] == torch.bfloat16  # the matmuls ran in bf16 ...
     assert seen["simnorm"] == torch.float32  # latents leave SimNorm in float32
-    if agent.model._embedder is not None:
-        assert seen["lstm"] == torch.bfloat16
+    if agent.model._embedder is not None:  # ... but not the LSTM (float16 on CUDA: layers.py)
+        assert seen["lstm"] == torch.float32
     for out in outs:
         assert set(out) == set(LOSS_KEYS)
         for k, v in out.items():

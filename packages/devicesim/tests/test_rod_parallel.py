@@ -64,3 +64,19 @@ def test_twisted_elimination_solves_random_block_tridiagonal_systems():
             want = np.linalg.solve(a, rhs[sb:sb + ns].ravel()).reshape(ns, 6)
             np.testing.assert_allclose(got[sb:sb + ns], want, rtol=0, atol=1e-12)
         np.testing.assert_allclose(lam.numpy(), lam0 + got, rtol=0, atol=1e-15)
+
+
+def test_auto_picks_the_solver_measured_fastest_for_the_batch():
+    """rod_solver="auto" (BENCHMARKS.md, H100): PCR up to pcr_max_envs on a GPU, the twisted
+    block solver up to blocks_max_envs, Thomas above and always on the CPU; an explicit choice
+    is kept."""
+    from endonav.devicesim.solver import SolverConfig, choose_rod_solver
+
+    auto = SolverConfig()
+    picks = {n: choose_rod_solver(auto, n, cuda=True) for n in (1, 1024, 1025, 4096, 4097, 16384)}
+    assert picks == {1: "pcr", 1024: "pcr", 1025: "blocks", 4096: "blocks", 4097: "thomas",
+                     16384: "thomas"}
+    assert {choose_rod_solver(auto, n, cuda=False) for n in (1, 4096, 16384)} == {"thomas"}
+    assert choose_rod_solver(SolverConfig(rod_solver="pcr"), 16384, cuda=True) == "pcr"
+    none = SolverConfig(pcr_max_envs=0, blocks_max_envs=0)
+    assert choose_rod_solver(none, 1, cuda=True) == "thomas"

@@ -187,6 +187,8 @@ def test_bad_input_gets_one_clear_error():
         SolverConfig(length_passes=-1)
     with pytest.raises(ValueError, match="pcr_max_envs"):
         SolverConfig(pcr_max_envs=-5)
+    with pytest.raises(ValueError, match="blocks_max_envs"):
+        SolverConfig(blocks_max_envs=-1)
     assert SolverConfig.from_overrides(["contact_filter=0.99", "substeps=30"]) == \
         SolverConfig(contact_filter=0.99, substeps=30)
     with pytest.raises(ValueError, match="'beta=1' is not KEY=VALUE"):

@@ -161,4 +161,10 @@ class LSTMEmbedder(nn.Module):
                     p.data[hidden : 2 * hidden] = 1.0
 
     def forward(self, seq: torch.Tensor) -> torch.Tensor:
-        return self.lstm(seq)[0]
+        # float32 also under bf16 autocast (TDMPC2Config.amp): CUDA autocast runs an LSTM in
+        # float16 whatever the autocast dtype, and that float16 output among the bf16 matmuls
+        # made torch.compile fail on the H100 ("Unexpected floating ScalarType in
+        # at::autocast::prioritize"); the LSTM is small, and the observations it reads keep
+        # their float32 precision (bf16 would round image coordinates to ~1 mm)
+        with torch.autocast(device_type=seq.device.type, enabled=False):
+            return self.lstm(upcast(seq))[0]

@@ -66,8 +66,9 @@ class SolverConfig:
     # O(N): best on the CPU), "pcr" (parallel cyclic reduction, one thread per segment,
     # O(N log N): lower latency while the batch leaves the GPU idle; rod_parallel.py),
     # "blocks" (assembly and update one thread per segment, the elimination a two-sided
-    # block Thomas, two threads per rod, each half the rod) or "auto" (pcr on a CUDA device
-    # with at most pcr_max_envs environments, else thomas). Same results to round-off (tested).
+    # block Thomas, two threads per rod, each half the rod) or "auto" (on a CUDA device pcr up
+    # to pcr_max_envs environments, blocks up to blocks_max_envs, thomas above; thomas on the
+    # CPU: choose_rod_solver). Same results to round-off (tested).
     rod_solver: str = "auto"
     # symmetric Gauss-Seidel sweeps of segment-length limits (+-5%) after the last wall
     # projection of each substep, then one more projection (contact_kernels.restore_lengths;
@@ -76,6 +77,8 @@ class SolverConfig:
     # env-steps (README, Soak)
     length_passes: int = 3
     pcr_max_envs: int = 1024  # H100: pcr 1.3x (wire) and 1.05x (pair) faster at 1024 envs
+    # H100, wire (fifth session): blocks 1.64x thomas at 4096 envs, 0.85x at 16,384
+    blocks_max_envs: int = 4096
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks"):
@@ -83,8 +86,9 @@ class SolverConfig:
                              "'thomas', 'pcr' or 'blocks'")
         if int(self.length_passes) < 0:
             raise ValueError("SolverConfig: length_passes must be >= 0")
-        if int(self.pcr_max_envs) < 0:
-            raise ValueError("SolverConfig: pcr_max_envs must be >= 0")
+        for key in ("pcr_max_envs", "blocks_max_envs"):
+            if int(getattr(self, key)) < 0:
+                raise ValueError(f"SolverConfig: {key} must be >= 0")
         for key in ("substeps", "iterations"):
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"SolverConfig: {key} must be >= 1")
@@ -117,6 +121,22 @@ class SolverConfig:
         return cls(**over)
 
 
+def choose_rod_solver(config: SolverConfig, n_envs: int, cuda: bool) -> str:
+    """What ``rod_solver="auto"`` runs for ``n_envs`` environments (BENCHMARKS.md, H100): on a
+    GPU the latency-bound small batches take PCR (one thread per segment), the middle sizes the
+    two-sided block factorisation (two threads per rod), large ones Thomas (one thread per rod,
+    O(N) work through registers); the CPU always takes Thomas (PCR was 6x slower there)."""
+    if config.rod_solver != "auto":
+        return config.rod_solver
+    if not cuda:
+        return "thomas"
+    if n_envs <= config.pcr_max_envs:
+        return "pcr"
+    if n_envs <= config.blocks_max_envs:
+        return "blocks"
+    return "thomas"
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
@@ -145,8 +165,7 @@ class SolverCosseratDirect:
         cfg = self.config
         self.rod_solver = cfg.rod_solver
         if self.rod_solver == "auto":
-            gpu = wp.get_device(m.device).is_cuda
-            self.rod_solver = "pcr" if gpu and m.n_envs <= cfg.pcr_max_envs else "thomas"
+            self.rod_solver = choose_rod_solver(cfg, m.n_envs, wp.get_device(m.device).is_cuda)
         if self.rod_solver in ("pcr", "blocks"):
             self._pcr_levels = max(1, math.ceil(math.log2(
                 max(dv.n_vertices - 1 for dv in m.devices))))
