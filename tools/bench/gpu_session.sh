@@ -6,8 +6,9 @@
 # A fresh machine compiles the Warp kernels first (rod_kernels 51 s on an H100): the first part
 # of a session needs the longer limit; later calls on the same warm machine reuse the cache.
 # PARTS: any of "sim env agents" (default: all); SIM_DEVICES: "wire wire+catheter" (default);
-# SIM_RUNS: solver:envs,... per sim run (default "blocks:1024,4096,16384 thomas:1,...,16384
-# pcr:1,64,256,1024").
+# SIM_RUNS: solver:envs,... per sim run (default "twisted:1024,4096,16384
+# thomas:4096,16384 blocks:1024,4096 pcr:1,64,1024"; blocks vs thomas was measured on the H100
+# in the fifth session, twisted not yet).
 # One 600 s command holds about three sim runs, so on one warm machine make three calls:
 #   PARTS=sim SIM_DEVICES=wire;  PARTS=sim SIM_DEVICES=wire+catheter;  PARTS="env agents"
 set -u
@@ -34,7 +35,7 @@ sim() {  # devices solver envs...
 }
 if [[ " $PARTS " == *" sim "* ]]; then
   for D in ${SIM_DEVICES:-wire wire+catheter}; do
-    for RUN in ${SIM_RUNS:-blocks:1024,4096,16384 thomas:1,64,256,1024,4096,16384 pcr:1,64,256,1024}; do
+    for RUN in ${SIM_RUNS:-twisted:1024,4096,16384 thomas:4096,16384 blocks:1024,4096 pcr:1,64,1024}; do
       IFS=, read -r -a ENVS <<< "${RUN#*:}"
       sim "$D" "${RUN%%:*}" "${ENVS[@]}"
     done
@@ -47,7 +48,7 @@ if [[ " $PARTS " == *" env "* ]]; then
 fi
 if [[ " $PARTS " == *" agents "* ]]; then
   part "$L_AG" agents python3 tools/bench/agents_speed.py --device cuda:0 --compile \
-    --skip-eager --sections updates --variants ${AG_VARIANTS:-graph_bf16_lstm,compile_graph_bf16_lstm,compile_graph_tf32_lstm} \
+    --skip-eager --sections updates --variants ${AG_VARIANTS:-compile_graph_bf16_lstm,compile_graph_tf32_nolstm,compile_graph_tf32_lstm} \
     --budget $((L_AG - 10)) --out "$O/agents.json"
 fi
 echo "=== end $(date -u +%T)"

@@ -169,8 +169,9 @@ def main(argv=None):
                     help="new random actions every K steps (0: one action for the whole run)")
     ap.add_argument("--length-passes", type=int, default=None,
                     help="SolverConfig.length_passes (default: its default)")
-    ap.add_argument("--rod-solver", choices=["auto", "thomas", "pcr", "blocks"], default="auto",
-                    help="SolverConfig.rod_solver (auto: pcr on a GPU up to pcr_max_envs)")
+    ap.add_argument("--rod-solver", default="auto",
+                    choices=["auto", "thomas", "pcr", "blocks", "twisted"],
+                    help="SolverConfig.rod_solver (auto: solver.choose_rod_solver)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True

@@ -363,12 +363,13 @@ def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
 
 def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm():
     """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks"
-    (parallel assembly and update around a serial elimination) and "thomas" (one thread per
+    (parallel assembly and update around a serial elimination), "twisted" (the same
+    elimination assembling as it goes) and "thomas" (one thread per
     rod) solve the same block-tridiagonal systems: wire + catheter pushed and turned round the
     bend tube for 5 control steps end within float32 round-off of each other (positions ~100
     mm: 1 ulp = 7.6e-6 mm), with the same contacts released and no fault."""
     out = {}
-    for mode in ("thomas", "pcr", "blocks"):
+    for mode in ("thomas", "pcr", "blocks", "twisted"):
         model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode))
         assert solver.rod_solver == mode
         for _ in range(5):
@@ -377,7 +378,7 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
                      state.fault.numpy(), solver._contact_normal.numpy())
     x0, q0, f0, c0 = out["thomas"]
     assert not f0.any()
-    for mode in ("pcr", "blocks"):
+    for mode in ("pcr", "blocks", "twisted"):
         x1, q1, f1, c1 = out[mode]
         assert np.abs(x0 - x1).max() < 2e-4, mode
         assert np.abs(q0 - q1).max() < 2e-5, mode

@@ -41,6 +41,7 @@ import warp as wp
 
 from endonav.devicesim.rod_kernels import (
     D0,
+    BlockJacobian,
     Devices,
     Layout,
     Params,
@@ -306,6 +307,127 @@ def twisted_sweep(
         y_prev = dinv * r
         scratch_g[sb + j] = g_prev
         rhs[sb + j] = y_prev
+
+
+@wp.func
+def store_jacobian(cur: BlockJacobian, k: int, jac_s: wp.array(dtype=wp.mat33d),
+                   jac_ba: wp.array(dtype=wp.mat33d), jac_bb: wp.array(dtype=wp.mat33d),
+                   jac_inv_l: wp.array(dtype=wp.float64)):
+    """Row k's Jacobian pieces for apply_updates."""
+    jac_s[k] = cur.js
+    jac_ba[k] = cur.ba
+    jac_bb[k] = cur.bb
+    jac_inv_l[k] = cur.inv_l
+
+
+@wp.kernel
+def twisted_fused_sweep(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    insertion_frame: wp.array(dtype=wp.quat),
+    rotation: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    q: wp.array(dtype=wp.quat),
+    lam: wp.array(dtype=wp.spatial_vectord),
+    contact_normal: wp.array(dtype=wp.vec3),
+    inserted: wp.array(dtype=float),
+    slaved: wp.array(dtype=wp.int32),
+    tip_shape: wp.array(dtype=float),
+    laid_rest: wp.array(dtype=wp.quat),
+    phase: int,
+    diag: wp.array(dtype=wp.spatial_matrixd),
+    upper: wp.array(dtype=wp.spatial_matrixd),
+    rhs: wp.array(dtype=wp.spatial_vectord),
+    scratch_g: wp.array(dtype=wp.spatial_matrixd),
+    jac_s: wp.array(dtype=wp.mat33d),
+    jac_ba: wp.array(dtype=wp.mat33d),
+    jac_bb: wp.array(dtype=wp.mat33d),
+    jac_inv_l: wp.array(dtype=wp.float64),
+):
+    """The "twisted" rod solver's first kernel: ``twisted_sweep`` with the rows assembled on
+    the fly in registers (as ``solve_rods`` does) instead of read from ``assemble_blocks``'
+    6x6 blocks in memory. Side 0 assembles and eliminates rows 0 .. m-1 downwards and
+    assembles row m, leaving its D, B and both couplings where ``twisted_middle`` reads them;
+    side 1 assembles and eliminates rows ns-1 .. m+1 upwards (row j needs the coupling to
+    row j - 1, so it assembles row j - 1 one step ahead). Both store the Jacobian pieces of
+    their rows for apply_updates. Then ``twisted_back`` and ``apply_updates`` as for
+    "blocks"."""
+    e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
+    if skip_segment(params, fault, e, d, phase):
+        return
+    n = dev.n_vertices[d]
+    rod = e * layout.n_devices + d
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
+                                                         rotation, inserted, tip_shape, e, rod)
+    g_prev = wp.spatial_matrixd()
+    y_prev = wp.spatial_vectord()
+    if side == 0:
+        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid_rest)
+        u_prev = wp.spatial_matrixd()
+        for j in range(m):
+            a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
+                                               slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
+                                               l_out, shape, inner_shape, cur)
+            store_jacobian(cur, sb + j, jac_s, jac_ba, jac_bb, jac_inv_l)
+            dmat = a_jj
+            r = b_j
+            if j > 0:
+                back = wp.transpose(u_prev)
+                dmat = dmat - back * g_prev
+                r = r - back * y_prev
+            dinv = inverse66_d(dmat)
+            g_prev = dinv * u_j
+            y_prev = dinv * r
+            scratch_g[sb + j] = g_prev
+            rhs[sb + j] = y_prev
+            u_prev = u_j
+            cur = nxt
+        a_m, b_m, u_m, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
+                                           slaved, laid_rest, vb, sb, m, n, pin_q, l_in,
+                                           l_out, shape, inner_shape, cur)
+        store_jacobian(cur, sb + m, jac_s, jac_ba, jac_bb, jac_inv_l)
+        diag[sb + m] = a_m
+        rhs[sb + m] = b_m
+        upper[sb + m] = u_m
+        if m > 0:
+            upper[sb + m - 1] = u_prev
+        return
+    count = ns - 1 - m
+    if count <= 0:
+        return
+    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, ns - 1, n, pin_q, l_in, l_out,
+                         shape, inner_shape, laid_rest)
+    a_j, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
+                                       laid_rest, vb, sb, ns - 1, n, pin_q, l_in, l_out,
+                                       shape, inner_shape, cur)
+    store_jacobian(cur, sb + ns - 1, jac_s, jac_ba, jac_bb, jac_inv_l)
+    for k in range(count):
+        j = ns - 1 - k
+        prev = block_jacobian(dev, d, params, x, q, u, vb, sb, j - 1, n, pin_q, l_in, l_out,
+                              shape, inner_shape, laid_rest)
+        a_p, b_p, u_p, _nx = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
+                                          slaved, laid_rest, vb, sb, j - 1, n, pin_q, l_in,
+                                          l_out, shape, inner_shape, prev)
+        dmat = a_j
+        r = b_j
+        if k > 0:  # the coupling to row j + 1, eliminated just before
+            dmat = dmat - u_j * g_prev
+            r = r - u_j * y_prev
+        dinv = inverse66_d(dmat)
+        g_prev = dinv * wp.transpose(u_p)
+        y_prev = dinv * r
+        scratch_g[sb + j] = g_prev
+        rhs[sb + j] = y_prev
+        if j - 1 > m:
+            store_jacobian(prev, sb + j - 1, jac_s, jac_ba, jac_bb, jac_inv_l)
+        a_j = a_p
+        b_j = b_p
+        u_j = u_p
 
 
 @wp.kernel

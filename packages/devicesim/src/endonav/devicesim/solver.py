@@ -66,7 +66,9 @@ class SolverConfig:
     # O(N): best on the CPU), "pcr" (parallel cyclic reduction, one thread per segment,
     # O(N log N): lower latency while the batch leaves the GPU idle; rod_parallel.py),
     # "blocks" (assembly and update one thread per segment, the elimination a two-sided
-    # block Thomas, two threads per rod, each half the rod) or "auto" (on a CUDA device pcr up
+    # block Thomas, two threads per rod, each half the rod), "twisted" (the same two-sided
+    # elimination assembling its rows in registers as it goes, no 6x6 blocks through memory;
+    # not yet timed on a GPU) or "auto" (on a CUDA device pcr up
     # to pcr_max_envs environments, blocks up to blocks_max_envs, thomas above; thomas on the
     # CPU: choose_rod_solver). Same results to round-off (tested).
     rod_solver: str = "auto"
@@ -81,9 +83,9 @@ class SolverConfig:
     blocks_max_envs: int = 4096
 
     def __post_init__(self) -> None:
-        if self.rod_solver not in ("auto", "thomas", "pcr", "blocks"):
+        if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
             raise ValueError(f"SolverConfig: rod_solver = {self.rod_solver!r} must be 'auto', "
-                             "'thomas', 'pcr' or 'blocks'")
+                             "'thomas', 'pcr', 'blocks' or 'twisted'")
         if int(self.length_passes) < 0:
             raise ValueError("SolverConfig: length_passes must be >= 0")
         for key in ("pcr_max_envs", "blocks_max_envs"):
@@ -166,7 +168,7 @@ class SolverCosseratDirect:
         self.rod_solver = cfg.rod_solver
         if self.rod_solver == "auto":
             self.rod_solver = choose_rod_solver(cfg, m.n_envs, wp.get_device(m.device).is_cuda)
-        if self.rod_solver in ("pcr", "blocks"):
+        if self.rod_solver in ("pcr", "blocks", "twisted"):
             self._pcr_levels = max(1, math.ceil(math.log2(
                 max(dv.n_vertices - 1 for dv in m.devices))))
             with wp.ScopedDevice(m.device):
@@ -301,7 +303,9 @@ class SolverCosseratDirect:
                 self._contact_normal])
 
     def _solve_rods(self, s: State, p, phase: int, launch) -> None:
-        """One XPBD iteration of every rod of ``phase``: the Thomas kernel, or the PCR chain."""
+        """One XPBD iteration of every rod of ``phase``: the Thomas kernel, the PCR chain, or
+        the twisted factorisation on assembled blocks ("blocks") or assembling as it goes
+        ("twisted")."""
         m = self.model
         dev = m.device
         if self.rod_solver == "thomas":
@@ -315,11 +319,19 @@ class SolverCosseratDirect:
         sets, jac = self._pcr, self._jac
         a0, b0, c0, d0, binv0 = sets[0]
         pcr = self.rod_solver == "pcr"
-        launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
-            m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-            s.material_coords, s.positions, s.orientations, self._lam, self._contact_normal,
-            s.inserted_length, self._slaved, s.tip_shape, s.laid_rest, phase,
-            b0, c0, d0, binv0, *jac, int(pcr)])
+        rods2 = 2 * m.n_envs * m.n_devices
+        if self.rod_solver == "twisted":
+            launch(rp.twisted_fused_sweep, rods2, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+                s.material_coords, s.positions, s.orientations, self._lam,
+                self._contact_normal, s.inserted_length, self._slaved, s.tip_shape,
+                s.laid_rest, phase, b0, c0, d0, self._g, *jac])
+        else:
+            launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
+                s.material_coords, s.positions, s.orientations, self._lam, self._contact_normal,
+                s.inserted_length, self._slaved, s.tip_shape, s.laid_rest, phase,
+                b0, c0, d0, binv0, *jac, int(pcr)])
         if pcr:
             for level in range(self._pcr_levels):
                 launch(rp.pcr_level, n_seg, device=dev, inputs=[
@@ -328,10 +340,10 @@ class SolverCosseratDirect:
             last = sets[self._pcr_levels % 2]
             launch(rp.pcr_finish, n_seg, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y, self._lam])
-        else:
-            rods2 = 2 * m.n_envs * m.n_devices
+        elif self.rod_solver == "blocks":
             launch(rp.twisted_sweep, rods2, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g])
+        if not pcr:
             launch(rp.twisted_back, rods2, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y, self._lam])
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
