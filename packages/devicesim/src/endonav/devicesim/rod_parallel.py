@@ -28,6 +28,10 @@ The "blocks" solver keeps the per-segment assembly and update but eliminates wit
 one up from row ns - 1, they meet at the middle row m = ns / 2, which both solve from their
 neighbours' results, and each substitutes back outwards (``twisted_sweep``, ``twisted_back``).
 O(N) work like Thomas, half its serial chain, twice its threads.
+The "twisted" solver runs the same two-sided elimination but assembles each row in the
+eliminating thread (``twisted_fused_sweep``), so the 6x6 blocks never go through memory (on
+the H100 the blocks solver's ``assemble_blocks`` was 126 of its ~330 ms per step at 16,384
+envs); only the middle row's blocks and the update's Jacobian pieces are stored.
 
 Storage: per segment, two sets (ping-pong) of the A, B, C, B^-1 6x6 blocks and the right-hand
 side, plus the Jacobian pieces the update needs: about 2.6 KB per segment, allocated only when
