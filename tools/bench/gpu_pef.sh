@@ -7,6 +7,10 @@
 # root: `source .device/base/install.sh && bash tools/bench/gpu_pef.sh`.
 # install.sh puts Warp on PYTHONPATH: everything here is *appended* to it (a session lost its
 # run to a PYTHONPATH that replaced it: every node failed with "No module named 'warp'").
+# SKIP (default "scaling"): phases of pef_gpu_run.py to leave out. The probe runs by default: it
+# compiles the Warp kernels once (~60 s) before the 12 Ray workers start; without it the first
+# wave of nodes took 201-211 s against 79-83 s for later waves (fifth session, H100), every
+# worker compiling at once. A resume on the warm machine can pass SKIP="probe scaling".
 # LIMIT (s, default 540): the whole command; the run gets SIGINT before it, so summary.json,
 # log.txt and the report (if reached) are written to $OUT/pef whatever happens.
 set -u
@@ -20,6 +24,6 @@ python3 -c "import warp, ray, gymnasium; print('warp', warp.__version__, 'ray', 
 nvidia-smi --query-gpu=name --format=csv,noheader
 left=$((LIMIT - SECONDS - 20))
 timeout -s INT -k 10 "$left" python3 tools/pef_gpu_run.py --out "$O/pef" --budget $((left - 5)) \
-  --parallel "${PARALLEL:-12}" --skip ${SKIP:-probe scaling} > "$O/pef.log" 2>&1
+  --parallel "${PARALLEL:-12}" --skip ${SKIP:-scaling} > "$O/pef.log" 2>&1
 echo "pef_gpu_run rc=$? after ${SECONDS} s"
 grep -v '^Module\|^Warp\|^   ' "$O/pef.log" | tail -n "${TAIL:-40}"
