@@ -460,6 +460,30 @@ def stack6_d(a: wp.vec3d, b: wp.vec3d):
 
 
 @wp.struct
+class RodArrays:
+    """What a rod solve reads and writes besides its scratch (one per State and solver): the
+    arguments the Thomas kernel and rod_parallel's assembling kernels share."""
+
+    insertion_frame: wp.array(dtype=wp.quat)
+    rotation: wp.array(dtype=float)
+    u: wp.array(dtype=float)  # material coordinates
+    x: wp.array(dtype=wp.vec3)
+    q: wp.array(dtype=wp.quat)
+    lam: wp.array(dtype=wp.spatial_vectord)
+    contact_normal: wp.array(dtype=wp.vec3)
+    inserted: wp.array(dtype=float)
+    slaved: wp.array(dtype=wp.int32)
+    tip_shape: wp.array(dtype=float)
+    laid_rest: wp.array(dtype=wp.quat)
+
+
+@wp.func
+def unpack_rods(r: RodArrays):
+    return (r.insertion_frame, r.rotation, r.u, r.x, r.q, r.lam, r.contact_normal, r.inserted,
+            r.slaved, r.tip_shape, r.laid_rest)
+
+
+@wp.struct
 class BlockJacobian:
     c_s: wp.vec3d  # stretch-shear violation
     c_b: wp.vec3d  # bend-twist violation
@@ -675,19 +699,9 @@ def solve_rods(
     dev: Devices,
     params: Params,
     fault: wp.array(dtype=wp.int32),
-    insertion_frame: wp.array(dtype=wp.quat),
-    rotation: wp.array(dtype=float),
-    u: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.quat),
-    lam: wp.array(dtype=wp.spatial_vectord),
-    contact_normal: wp.array(dtype=wp.vec3),
-    inserted: wp.array(dtype=float),
-    slaved: wp.array(dtype=wp.int32),
+    rods: RodArrays,
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
-    tip_shape: wp.array(dtype=float),
-    laid_rest: wp.array(dtype=wp.quat),
     phase: int,
 ):
     """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
@@ -702,6 +716,8 @@ def solve_rods(
         return
     if (phase == 1 and d == params.coax_inner) or (phase == 2 and d != params.coax_inner):
         return
+    insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
+        laid_rest = unpack_rods(rods)
     n = dev.n_vertices[d]
     ns = n - 1
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]

@@ -49,6 +49,7 @@ from endonav.devicesim.rod_kernels import (
     Devices,
     Layout,
     Params,
+    RodArrays,
     apply_row,
     assemble_row,
     block_jacobian,
@@ -56,6 +57,7 @@ from endonav.devicesim.rod_kernels import (
     inverse66_d,
     rod_context,
     top3_d,
+    unpack_rods,
 )
 
 
@@ -90,17 +92,7 @@ def assemble_blocks(
     dev: Devices,
     params: Params,
     fault: wp.array(dtype=wp.int32),
-    insertion_frame: wp.array(dtype=wp.quat),
-    rotation: wp.array(dtype=float),
-    u: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.quat),
-    lam: wp.array(dtype=wp.spatial_vectord),
-    contact_normal: wp.array(dtype=wp.vec3),
-    inserted: wp.array(dtype=float),
-    slaved: wp.array(dtype=wp.int32),
-    tip_shape: wp.array(dtype=float),
-    laid_rest: wp.array(dtype=wp.quat),
+    rods: RodArrays,
     phase: int,
     diag: wp.array(dtype=wp.spatial_matrixd),
     upper: wp.array(dtype=wp.spatial_matrixd),
@@ -119,6 +111,8 @@ def assemble_blocks(
     e, d, j = segment_owner(layout, dev, tid)
     if skip_segment(params, fault, e, d, phase):
         return
+    insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
+        laid_rest = unpack_rods(rods)
     n = dev.n_vertices[d]
     rod = e * layout.n_devices + d
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
@@ -330,17 +324,7 @@ def twisted_fused_sweep(
     dev: Devices,
     params: Params,
     fault: wp.array(dtype=wp.int32),
-    insertion_frame: wp.array(dtype=wp.quat),
-    rotation: wp.array(dtype=float),
-    u: wp.array(dtype=float),
-    x: wp.array(dtype=wp.vec3),
-    q: wp.array(dtype=wp.quat),
-    lam: wp.array(dtype=wp.spatial_vectord),
-    contact_normal: wp.array(dtype=wp.vec3),
-    inserted: wp.array(dtype=float),
-    slaved: wp.array(dtype=wp.int32),
-    tip_shape: wp.array(dtype=float),
-    laid_rest: wp.array(dtype=wp.quat),
+    rods: RodArrays,
     phase: int,
     diag: wp.array(dtype=wp.spatial_matrixd),
     upper: wp.array(dtype=wp.spatial_matrixd),
@@ -362,6 +346,8 @@ def twisted_fused_sweep(
     e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
     if skip_segment(params, fault, e, d, phase):
         return
+    insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
+        laid_rest = unpack_rods(rods)
     n = dev.n_vertices[d]
     rod = e * layout.n_devices + d
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]

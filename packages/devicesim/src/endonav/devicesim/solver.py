@@ -164,6 +164,7 @@ class SolverCosseratDirect:
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
             self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
+        self._rods = None  # (arrays, RodArrays) of the last solve (_rod_arrays)
         cfg = self.config
         self.rod_solver = cfg.rod_solver
         if self.rod_solver == "auto":
@@ -308,12 +309,10 @@ class SolverCosseratDirect:
         ("twisted")."""
         m = self.model
         dev = m.device
+        rods = self._rod_arrays(s)
         if self.rod_solver == "thomas":
             launch(rk.solve_rods, m.n_envs * m.n_devices, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                s.material_coords, s.positions, s.orientations, self._lam,
-                self._contact_normal, s.inserted_length, self._slaved, self._g,
-                self._y, s.tip_shape, s.laid_rest, phase])
+                m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase])
             return
         n_seg = m.n_envs * m.segments_per_env
         sets, jac = self._pcr, self._jac
@@ -322,16 +321,10 @@ class SolverCosseratDirect:
         rods2 = 2 * m.n_envs * m.n_devices
         if self.rod_solver == "twisted":
             launch(rp.twisted_fused_sweep, rods2, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                s.material_coords, s.positions, s.orientations, self._lam,
-                self._contact_normal, s.inserted_length, self._slaved, s.tip_shape,
-                s.laid_rest, phase, b0, c0, d0, self._g, *jac])
+                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, *jac])
         else:
             launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, m.env_insertion_frame, s.rotation,
-                s.material_coords, s.positions, s.orientations, self._lam, self._contact_normal,
-                s.inserted_length, self._slaved, s.tip_shape, s.laid_rest, phase,
-                b0, c0, d0, binv0, *jac, int(pcr)])
+                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, binv0, *jac, int(pcr)])
         if pcr:
             for level in range(self._pcr_levels):
                 launch(rp.pcr_level, n_seg, device=dev, inputs=[
@@ -349,6 +342,21 @@ class SolverCosseratDirect:
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
             s.orientations, self._contact_normal, self._slaved, phase, self._y, *jac])
+
+    def _rod_arrays(self, s: State) -> rk.RodArrays:
+        """The rod-solve kernels' arrays of State ``s`` (built again only when one of them is
+        another array object than last time)."""
+        arrays = (self.model.env_insertion_frame, s.rotation, s.material_coords, s.positions,
+                  s.orientations, self._lam, self._contact_normal, s.inserted_length,
+                  self._slaved, s.tip_shape, s.laid_rest)
+        cached = self._rods
+        if cached is not None and all(a is b for a, b in zip(cached[0], arrays, strict=True)):
+            return cached[1]
+        r = rk.RodArrays()
+        (r.insertion_frame, r.rotation, r.u, r.x, r.q, r.lam, r.contact_normal, r.inserted,
+         r.slaved, r.tip_shape, r.laid_rest) = arrays
+        self._rods = (arrays, r)
+        return r
 
     def _carry_inner(self, s: State, launch=wp.launch) -> None:
         m = self.model
