@@ -445,6 +445,22 @@ def inverse66_d(m: wp.spatial_matrixd):
 
 
 @wp.func
+def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, back: wp.spatial_matrixd,
+                  g_prev: wp.spatial_matrixd, y_prev: wp.spatial_vectord,
+                  fwd: wp.spatial_matrixd, first: bool):
+    """One block Thomas step: with S = B - K G' and r = D - K y' (K = ``back``, the coupling to
+    the row eliminated before; S = B, r = D for the ``first`` row), G = S^-1 F and y = S^-1 r
+    (F = ``fwd``, the coupling to the next row). Returns (G, y)."""
+    dmat = diag
+    r = rhs
+    if not first:
+        dmat = diag - back * g_prev
+        r = rhs - back * y_prev
+    dinv = inverse66_d(dmat)
+    return dinv * fwd, dinv * r
+
+
+@wp.func
 def top3_d(v: wp.spatial_vectord):
     return wp.vec3d(v[0], v[1], v[2])
 
@@ -734,14 +750,7 @@ def solve_rods(
         a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                            slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
                                            l_out, shape, inner_shape, cur)
-        dmat = a_jj
-        rhs = b_j
-        if j > 0:
-            dmat = a_jj - wp.transpose(u_prev) * g_prev
-            rhs = b_j - wp.transpose(u_prev) * y_prev
-        dinv = inverse66_d(dmat)
-        y_j = dinv * rhs
-        g_j = dinv * u_j
+        g_j, y_j = eliminate_row(a_jj, b_j, wp.transpose(u_prev), g_prev, y_prev, u_j, j == 0)
         scratch_g[sb + j] = g_j
         scratch_y[sb + j] = y_j
         g_prev = g_j

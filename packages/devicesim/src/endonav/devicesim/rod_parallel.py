@@ -54,11 +54,32 @@ from endonav.devicesim.rod_kernels import (
     assemble_row,
     block_jacobian,
     bottom3_d,
+    eliminate_row,
     inverse66_d,
     rod_context,
     top3_d,
     unpack_rods,
 )
+
+
+@wp.struct
+class RowJacobians:
+    """Per block row, the Jacobian pieces the update needs (written where the row is
+    assembled, read by apply_updates)."""
+
+    js: wp.array(dtype=wp.mat33d)
+    ba: wp.array(dtype=wp.mat33d)
+    bb: wp.array(dtype=wp.mat33d)
+    inv_l: wp.array(dtype=wp.float64)
+
+
+@wp.func
+def store_jacobian(cur: BlockJacobian, k: int, jac: RowJacobians):
+    """Row k's Jacobian pieces for apply_updates."""
+    jac.js[k] = cur.js
+    jac.ba[k] = cur.ba
+    jac.bb[k] = cur.bb
+    jac.inv_l[k] = cur.inv_l
 
 
 @wp.func
@@ -98,10 +119,7 @@ def assemble_blocks(
     upper: wp.array(dtype=wp.spatial_matrixd),
     rhs: wp.array(dtype=wp.spatial_vectord),
     diag_inv: wp.array(dtype=wp.spatial_matrixd),
-    jac_s: wp.array(dtype=wp.mat33d),
-    jac_ba: wp.array(dtype=wp.mat33d),
-    jac_bb: wp.array(dtype=wp.mat33d),
-    jac_inv_l: wp.array(dtype=wp.float64),
+    jac: RowJacobians,
     want_inverse: int,
 ):
     """Row j of the system (diagonal block, the block coupling it to row j + 1, right-hand
@@ -129,10 +147,7 @@ def assemble_blocks(
     upper[tid] = u_j
     if want_inverse != 0:
         diag_inv[tid] = inverse66_d(a_jj)
-    jac_s[tid] = cur.js
-    jac_ba[tid] = cur.ba
-    jac_bb[tid] = cur.bb
-    jac_inv_l[tid] = cur.inv_l
+    store_jacobian(cur, tid, jac)
 
 
 @wp.kernel
@@ -295,27 +310,10 @@ def twisted_sweep(
             fwd = wp.transpose(upper[sb + j - 1])
             if k > 0:
                 back = upper[sb + j]
-        dmat = diag[sb + j]
-        r = rhs[sb + j]
-        if k > 0:
-            dmat = dmat - back * g_prev
-            r = r - back * y_prev
-        dinv = inverse66_d(dmat)
-        g_prev = dinv * fwd
-        y_prev = dinv * r
+        g_prev, y_prev = eliminate_row(diag[sb + j], rhs[sb + j], back, g_prev, y_prev, fwd,
+                                       k == 0)
         scratch_g[sb + j] = g_prev
         rhs[sb + j] = y_prev
-
-
-@wp.func
-def store_jacobian(cur: BlockJacobian, k: int, jac_s: wp.array(dtype=wp.mat33d),
-                   jac_ba: wp.array(dtype=wp.mat33d), jac_bb: wp.array(dtype=wp.mat33d),
-                   jac_inv_l: wp.array(dtype=wp.float64)):
-    """Row k's Jacobian pieces for apply_updates."""
-    jac_s[k] = cur.js
-    jac_ba[k] = cur.ba
-    jac_bb[k] = cur.bb
-    jac_inv_l[k] = cur.inv_l
 
 
 @wp.kernel
@@ -330,10 +328,7 @@ def twisted_fused_sweep(
     upper: wp.array(dtype=wp.spatial_matrixd),
     rhs: wp.array(dtype=wp.spatial_vectord),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
-    jac_s: wp.array(dtype=wp.mat33d),
-    jac_ba: wp.array(dtype=wp.mat33d),
-    jac_bb: wp.array(dtype=wp.mat33d),
-    jac_inv_l: wp.array(dtype=wp.float64),
+    jac: RowJacobians,
 ):
     """The "twisted" rod solver's first kernel: ``twisted_sweep`` with the rows assembled on
     the fly in registers (as ``solve_rods`` does) instead of read from ``assemble_blocks``'
@@ -363,16 +358,9 @@ def twisted_fused_sweep(
             a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                                slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
                                                l_out, shape, inner_shape, cur)
-            store_jacobian(cur, sb + j, jac_s, jac_ba, jac_bb, jac_inv_l)
-            dmat = a_jj
-            r = b_j
-            if j > 0:
-                back = wp.transpose(u_prev)
-                dmat = dmat - back * g_prev
-                r = r - back * y_prev
-            dinv = inverse66_d(dmat)
-            g_prev = dinv * u_j
-            y_prev = dinv * r
+            store_jacobian(cur, sb + j, jac)
+            g_prev, y_prev = eliminate_row(a_jj, b_j, wp.transpose(u_prev), g_prev, y_prev,
+                                           u_j, j == 0)
             scratch_g[sb + j] = g_prev
             rhs[sb + j] = y_prev
             u_prev = u_j
@@ -380,7 +368,7 @@ def twisted_fused_sweep(
         a_m, b_m, u_m, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                            slaved, laid_rest, vb, sb, m, n, pin_q, l_in,
                                            l_out, shape, inner_shape, cur)
-        store_jacobian(cur, sb + m, jac_s, jac_ba, jac_bb, jac_inv_l)
+        store_jacobian(cur, sb + m, jac)
         diag[sb + m] = a_m
         rhs[sb + m] = b_m
         upper[sb + m] = u_m
@@ -395,7 +383,7 @@ def twisted_fused_sweep(
     a_j, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
                                        laid_rest, vb, sb, ns - 1, n, pin_q, l_in, l_out,
                                        shape, inner_shape, cur)
-    store_jacobian(cur, sb + ns - 1, jac_s, jac_ba, jac_bb, jac_inv_l)
+    store_jacobian(cur, sb + ns - 1, jac)
     for k in range(count):
         j = ns - 1 - k
         prev = block_jacobian(dev, d, params, x, q, u, vb, sb, j - 1, n, pin_q, l_in, l_out,
@@ -403,18 +391,12 @@ def twisted_fused_sweep(
         a_p, b_p, u_p, _nx = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                           slaved, laid_rest, vb, sb, j - 1, n, pin_q, l_in,
                                           l_out, shape, inner_shape, prev)
-        dmat = a_j
-        r = b_j
-        if k > 0:  # the coupling to row j + 1, eliminated just before
-            dmat = dmat - u_j * g_prev
-            r = r - u_j * y_prev
-        dinv = inverse66_d(dmat)
-        g_prev = dinv * wp.transpose(u_p)
-        y_prev = dinv * r
+        # back: the coupling to row j + 1, eliminated just before; fwd: to row j - 1
+        g_prev, y_prev = eliminate_row(a_j, b_j, u_j, g_prev, y_prev, wp.transpose(u_p), k == 0)
         scratch_g[sb + j] = g_prev
         rhs[sb + j] = y_prev
         if j - 1 > m:
-            store_jacobian(prev, sb + j - 1, jac_s, jac_ba, jac_bb, jac_inv_l)
+            store_jacobian(prev, sb + j - 1, jac)
         a_j = a_p
         b_j = b_p
         u_j = u_p
@@ -473,10 +455,7 @@ def apply_updates(
     slaved: wp.array(dtype=wp.int32),
     phase: int,
     dlam: wp.array(dtype=wp.spatial_vectord),
-    jac_s: wp.array(dtype=wp.mat33d),
-    jac_ba: wp.array(dtype=wp.mat33d),
-    jac_bb: wp.array(dtype=wp.mat33d),
-    jac_inv_l: wp.array(dtype=wp.float64),
+    jac: RowJacobians,
 ):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, with
     the wall's hold of ``solve_rods`` (the proximal vertex stays pinned)."""
@@ -498,10 +477,10 @@ def apply_updates(
     dlb_prev = wp.vec3d()
     bb_prev = wp.mat33d()
     if j > 0:
-        inv_l_prev = jac_inv_l[tid - 1]
+        inv_l_prev = jac.inv_l[tid - 1]
         dls_prev = top3_d(dlam[tid - 1])
         dlb_prev = bottom3_d(dlam[tid - 1])
-        bb_prev = jac_bb[tid - 1]
+        bb_prev = jac.bb[tid - 1]
     apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
-              jac_inv_l[tid], jac_s[tid], jac_ba[tid], dl, inv_l_prev, dls_prev, dlb_prev,
+              jac.inv_l[tid], jac.js[tid], jac.ba[tid], dl, inv_l_prev, dls_prev, dlb_prev,
               bb_prev)

@@ -180,8 +180,11 @@ class SolverCosseratDirect:
                         else (lambda k, t: k == 0 and t in (1, 2, 3)))
                 self._pcr = [tuple(wp.zeros(ns if used(k, t) else 1, dtype=kind)
                                    for t, kind in enumerate(kinds)) for k in range(2)]
-                self._jac = (wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.mat33d),
-                             wp.zeros(ns, dtype=wp.mat33d), wp.zeros(ns, dtype=wp.float64))
+                self._jac = rp.RowJacobians()
+                self._jac.js = wp.zeros(ns, dtype=wp.mat33d)
+                self._jac.ba = wp.zeros(ns, dtype=wp.mat33d)
+                self._jac.bb = wp.zeros(ns, dtype=wp.mat33d)
+                self._jac.inv_l = wp.zeros(ns, dtype=wp.float64)
         self._params_dt = None
         self._params = None
         self._recorded = None  # CPU: (state, control, dt, a substep's launches, the step end's)
@@ -321,10 +324,10 @@ class SolverCosseratDirect:
         rods2 = 2 * m.n_envs * m.n_devices
         if self.rod_solver == "twisted":
             launch(rp.twisted_fused_sweep, rods2, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, *jac])
+                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, jac])
         else:
             launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, binv0, *jac, int(pcr)])
+                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, binv0, jac, int(pcr)])
         if pcr:
             for level in range(self._pcr_levels):
                 launch(rp.pcr_level, n_seg, device=dev, inputs=[
@@ -341,7 +344,7 @@ class SolverCosseratDirect:
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y, self._lam])
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
-            s.orientations, self._contact_normal, self._slaved, phase, self._y, *jac])
+            s.orientations, self._contact_normal, self._slaved, phase, self._y, jac])
 
     def _rod_arrays(self, s: State) -> rk.RodArrays:
         """The rod-solve kernels' arrays of State ``s`` (built again only when one of them is
