@@ -191,6 +191,10 @@ def test_bad_input_gets_one_clear_error():
         SolverConfig(blocks_max_envs=-1)
     assert SolverConfig.from_overrides(["contact_filter=0.99", "substeps=30"]) == \
         SolverConfig(contact_filter=0.99, substeps=30)
+    assert SolverConfig.from_overrides(["inner_contact_filter=0.999"]).inner_contact_filter \
+        == 0.999
+    with pytest.raises(ValueError, match=r"inner_contact_filter = 1.5 must be in \[0, 1\]"):
+        SolverConfig(inner_contact_filter=1.5)
     with pytest.raises(ValueError, match="'beta=1' is not KEY=VALUE"):
         SolverConfig.from_overrides(["beta=1"])
     with pytest.raises(ValueError, match="substeps = '2.5' is not a int"):

@@ -71,6 +71,7 @@ class Params:
     max_speed: float  # mm/s: faster than this is a fault
     max_stretch: float  # segment length / rest length beyond this in a substep: a fault
     contact_filter: float  # 0..1: how much a touching vertex is held along the wall normal
+    inner_contact_filter: float  # the same for the inner device of a coaxial pair (the wire)
     coax_inner: int  # device running inside the other (the wire), -1: no coaxial pair
     coax_outer: int  # the device around it (the catheter)
     shape_rate: float  # 1/s: how fast a reset rod's tip regains its rest curvature
@@ -605,6 +606,15 @@ def carried_mass_factor(dev: Devices, params: Params, d: int, u_i: float, l_in: 
 
 
 @wp.func
+def wall_hold(params: Params, d: int):
+    """How strongly device d's touching vertices are held along the wall normal in the solve
+    (SolverConfig.contact_filter, or inner_contact_filter for the wire of a coaxial pair)."""
+    if d == params.coax_inner:
+        return params.inner_contact_filter
+    return params.contact_filter
+
+
+@wp.func
 def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int, n: int,
                  contact_normal: wp.array(dtype=wp.vec3), beta: float,
                  slaved: wp.array(dtype=wp.int32), carried: float):
@@ -649,7 +659,7 @@ def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3
     j + 1's Jacobians (``cur`` again for the last row). Shared by the Thomas kernel and the
     one-thread-per-segment assembly (rod_parallel.py)."""
     ns = n - 1
-    beta = params.contact_filter
+    beta = wall_hold(params, d)
     eye = wp.identity(n=3, dtype=wp.float64)
     wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
     wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
@@ -690,7 +700,7 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     normal frozen as in the solve). There is no release here: contain_vertices sets every
     vertex's contact normal before the next solve (a release written here was never read:
     removing it left runs bit-identical)."""
-    beta = params.contact_filter
+    beta = wall_hold(params, d)
     dls = top3_d(dl)
     dlb = bottom3_d(dl)
     # unconstrained update of vertex j, then the wall's part of it

@@ -59,6 +59,11 @@ class SolverConfig:
     # solve (constraint filtering: inverse mass w (I - beta n n^T)); 1.0 made the linearised
     # system blow up at the first contact, 0.9 measured best (README, Wall)
     contact_filter: float = 0.9
+    # the hold of the inner device of a coaxial pair (the wire) where it differs (None: the
+    # same). Its free part beyond the catheter is a short lever for which a stiff hold is
+    # still well conditioned: 0.999 made the scripted pair's A2 episodes last 4.4 s before
+    # their fault instead of 0.8 s (README, Limits); not a default: they still all fault
+    inner_contact_filter: float | None = None
     # s: after a reset a rod's rest shape moves from the shape it was laid in to its own over
     # this time (relax_envs; a laid rod springing back in one substep tore segments: README)
     shape_relax_time: float = 0.5
@@ -99,6 +104,10 @@ class SolverConfig:
             v = float(getattr(self, key))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"SolverConfig: {key} = {v!r} must be finite and >= 0")
+        for key in ("contact_filter", "inner_contact_filter"):
+            v = getattr(self, key)
+            if v is not None and not (math.isfinite(float(v)) and 0.0 <= float(v) <= 1.0):
+                raise ValueError(f"SolverConfig: {key} = {v!r} must be in [0, 1]")
         if not 1.0 < self.max_stretch <= self.max_substep_stretch:
             raise ValueError(f"SolverConfig: need 1 < max_stretch ({self.max_stretch}) <= "
                              f"max_substep_stretch ({self.max_substep_stretch})")
@@ -114,7 +123,8 @@ class SolverConfig:
             if not sep or key not in cls.__dataclass_fields__:
                 raise ValueError(f"SolverConfig: {kv!r} is not KEY=VALUE with KEY one of "
                                  f"{', '.join(cls.__dataclass_fields__)}")
-            typ = type(getattr(cls(), key))
+            default = getattr(cls(), key)
+            typ = float if default is None else type(default)
             try:
                 over[key] = typ(val)
             except ValueError:
@@ -199,6 +209,9 @@ class SolverCosseratDirect:
             p.max_speed = self.config.max_speed
             p.max_stretch = self.config.max_substep_stretch
             p.contact_filter = self.config.contact_filter
+            inner_hold = self.config.inner_contact_filter
+            p.inner_contact_filter = (self.config.contact_filter if inner_hold is None
+                                      else inner_hold)
             inner, outer = (self.model.coaxial[:2] if self.model.coaxial is not None
                             else (-1, -1))
             p.coax_inner = int(inner)
