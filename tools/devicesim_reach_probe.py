@@ -117,6 +117,20 @@ class FaultTracer:
                 "faults": self.records}
 
 
+def worst_stretch(env) -> np.ndarray:
+    """[envs] the largest segment length / rest length over every device of each env."""
+    m, st = env.model, env.state
+    x = st.positions.numpy().reshape(m.n_envs, -1, 3)
+    u = st.material_coords.numpy().reshape(m.n_envs, -1)
+    out = np.zeros(m.n_envs)
+    for d in range(m.n_devices):
+        sl = m.device_slice(d)
+        ratio = (np.linalg.norm(np.diff(x[:, sl], axis=1), axis=2)
+                 / np.maximum(np.abs(np.diff(u[:, sl], axis=1)), 1e-9))
+        out = np.maximum(out, ratio.max(axis=1))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default="out/ds40")
@@ -163,6 +177,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.seed)
     visited = [set() for _ in range(n)]
     successes = faults = episodes = 0
+    stretch: list[np.ndarray] = []  # per step, the running envs' worst segment stretch
     t0 = time.time()
     a = np.zeros((n, env.single_action_space.shape[0]), np.float32)
     for k in range(args.steps):
@@ -174,6 +189,7 @@ def main(argv=None) -> int:
                 a[:, 0] = rng.uniform(-0.4, 1.0, n)
             act = torch.as_tensor(a)
         obs, _, term, trunc, info = env.step(act)
+        stretch.append(worst_stretch(env)[~(term | trunc).numpy()])
         for e in range(n):
             visited[e].add(names[int(env._loc_branch[e])])
         done = (term | trunc).numpy()
@@ -182,13 +198,20 @@ def main(argv=None) -> int:
             successes += int(term.numpy().sum())
             faults += int(np.asarray(info["final_info"]["fault"])[done].sum())
     counts = Counter(b for s in visited for b in s)
+    worst = np.concatenate(stretch) if stretch else np.zeros(0)
     res = {"patient": args.patient, "task": args.task, "devices": args.devices, "envs": n,
            "solver": over,
            "steps": args.steps, "hold": args.hold, "seed": args.seed,
            "wall_s": round(time.time() - t0, 1), "episodes_ended": episodes,
            "successes": successes, "faults": faults,
            "policy": args.policy,
-           "envs_whose_tip_visited": dict(counts.most_common())}
+           "envs_whose_tip_visited": dict(counts.most_common()),
+           # after each step, over the envs still running: the worst segment's length / rest
+           "worst_stretch": {"env_steps": int(worst.size),
+                             **({f"p{q}": round(float(np.percentile(worst, q)), 3)
+                                 for q in (50, 99)} if worst.size else {}),
+                             **{f"above_{t}": int((worst > t).sum())
+                                for t in (1.1, 1.25, 1.5, 2.0)}}}
     if tracer is not None:
         res["trace"] = tracer.summary()
     print(json.dumps(res, indent=1))

@@ -14,7 +14,7 @@ from endonav.devicesim import rod_parallel as rp
 def test_twisted_elimination_solves_random_block_tridiagonal_systems():
     """twisted_sweep + twisted_back solve A dlambda = D for symmetric positive definite
     block-tridiagonal A (6x6 blocks) of every rod, whatever the parity of its row count
-    (2, 3, 4 and 7 segments), to float64 round-off, and add dlambda to lambda."""
+    (2, 3, 4 and 7 segments), to float64 round-off (lambda += dlambda is apply_updates')."""
     tube = TubeSet.from_polyline(*bend_tube())
     rng = np.random.default_rng(3)
     for n_a, n_b in ((3, 4), (5, 8)):
@@ -27,7 +27,6 @@ def test_twisted_elimination_solves_random_block_tridiagonal_systems():
         diag = np.zeros((n_seg, 6, 6))
         upper = np.zeros((n_seg, 6, 6))
         rhs = rng.normal(size=(n_seg, 6))
-        lam0 = rng.normal(size=(n_seg, 6))
         rods = []
         for e in range(m.n_envs):
             for d, dv in enumerate(devs):
@@ -44,7 +43,6 @@ def test_twisted_elimination_solves_random_block_tridiagonal_systems():
                                                     (rhs, wp.spatial_vectord))]
         scratch = wp.zeros(n_seg, dtype=wp.spatial_matrixd)
         dlam = wp.zeros(n_seg, dtype=wp.spatial_vectord)
-        lam = wp.array(lam0, dtype=wp.spatial_vectord)
         p = rk.Params()
         p.coax_inner = -1
         p.coax_outer = -1
@@ -52,7 +50,7 @@ def test_twisted_elimination_solves_random_block_tridiagonal_systems():
         common = [m.layout, m.dev, p, fault, 0, *arrays, scratch]
         n_threads = 2 * m.n_envs * m.n_devices
         wp.launch(rp.twisted_sweep, n_threads, inputs=common, device="cpu")
-        wp.launch(rp.twisted_back, n_threads, inputs=[*common, dlam, lam], device="cpu")
+        wp.launch(rp.twisted_back, n_threads, inputs=[*common, dlam], device="cpu")
         got = dlam.numpy()
         for sb, ns in rods:
             a = np.zeros((6 * ns, 6 * ns))
@@ -63,7 +61,6 @@ def test_twisted_elimination_solves_random_block_tridiagonal_systems():
                     a[6 * j + 6:6 * j + 12, 6 * j:6 * j + 6] = upper[sb + j].T
             want = np.linalg.solve(a, rhs[sb:sb + ns].ravel()).reshape(ns, 6)
             np.testing.assert_allclose(got[sb:sb + ns], want, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(lam.numpy(), lam0 + got, rtol=0, atol=1e-15)
 
 
 def test_auto_picks_the_solver_measured_fastest_for_the_batch():

@@ -122,9 +122,9 @@ def test_environments_are_independent_and_a_fault_is_reset_alone():
 
 
 def test_stretch_flags_at_the_step_end_or_beyond_the_substep_limit():
-    """SolverConfig.max_stretch (1.5) is checked at the end of a control step
+    """SolverConfig.max_stretch (2.5) is checked at the end of a control step
     (rod_kernels.check_stretch), max_substep_stretch (4.0) inside it (update_velocities):
-    one wire segment of env 1 stretched to 2x is flagged by the end-of-step check but not by
+    one wire segment of env 1 stretched to 3x is flagged by the end-of-step check but not by
     a substep's; 4.5x is flagged by both; env 0 (at rest) never; max_stretch must lie in
     (1, max_substep_stretch]."""
     b = ModelBuilder([GUIDEWIRE_0035], initial_inserted=[20.0])
@@ -132,7 +132,7 @@ def test_stretch_flags_at_the_step_end_or_beyond_the_substep_limit():
     model = b.finalize("cpu")
     solver = SolverCosseratDirect(model)
     nv = model.vertices_per_env
-    for factor, substep_flags in ((2.0, False), (4.5, True)):
+    for factor, substep_flags in ((3.0, False), (4.5, True)):
         state = model.state()
         reset_envs(model, state)
         x = state.positions.numpy()
@@ -199,6 +199,8 @@ def test_bad_input_gets_one_clear_error():
         SolverConfig.from_overrides(["beta=1"])
     with pytest.raises(ValueError, match="substeps = '2.5' is not a int"):
         SolverConfig.from_overrides(["substeps=2.5"])
+    with pytest.raises(ValueError, match="max_step = -1.0 must be finite and >= 0"):
+        SolverConfig(max_step=-1.0)
     with pytest.raises(ValueError, match="guidewire_0035.*invalid soft_tip_scale"):
         replace(GUIDEWIRE_0035, soft_tip_length=10.0, soft_tip_scale=0.0)
     with pytest.raises(ValueError, match="invalid soft_tip_ramp"):
@@ -365,16 +367,24 @@ def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
         assert np.array_equal(a, b)
 
 
-def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm():
+@pytest.mark.parametrize("case", ["soft_hold", "defaults", "damped"])
+def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(case):
     """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks"
     (parallel assembly and update around a serial elimination), "twisted" (the same
     elimination assembling as it goes) and "thomas" (one thread per
     rod) solve the same block-tridiagonal systems: wire + catheter pushed and turned round the
     bend tube for 5 control steps end within float32 round-off of each other (positions ~100
-    mm: 1 ulp = 7.6e-6 mm), with the same contacts released and no fault."""
+    mm: 1 ulp = 7.6e-6 mm), with the same contacts and no fault. "soft_hold": the wire held
+    at the wall like the catheter (0.9); "defaults": its stiff hold (0.999), where PCR's
+    eliminations lose more digits (within 1e-3 mm and 5e-3 in the quaternions; measured
+    4-6e-4 and 1.8e-3; blocks and twisted stay at 2e-4); "damped": max_step 0.02
+    mm, which binds (the rods end 1.6 mm from where they do without), within 1e-3 mm (the
+    step's scale is a maximum over the rod, so round-off moves it a little every solve)."""
+    kw = {"soft_hold": {"inner_contact_filter": None, "max_step": 0.0}, "defaults": {},
+          "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
     out = {}
     for mode in ("thomas", "pcr", "blocks", "twisted"):
-        model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode))
+        model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode, **kw))
         assert solver.rod_solver == mode
         for _ in range(5):
             solver.step(state, state, control)
@@ -382,10 +392,17 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
                      state.fault.numpy(), solver._contact_normal.numpy())
     x0, q0, f0, c0 = out["thomas"]
     assert not f0.any()
+    if case == "damped":
+        model, state, control, solver = pair_in_bend(SolverConfig(**{**kw, "max_step": 0.0}))
+        for _ in range(5):
+            solver.step(state, state, control)
+        assert np.abs(state.positions.numpy() - x0).max() > 0.5
     for mode in ("pcr", "blocks", "twisted"):
+        tol = 2e-4 if case == "soft_hold" or (case == "defaults" and mode != "pcr") else 1e-3
         x1, q1, f1, c1 = out[mode]
-        assert np.abs(x0 - x1).max() < 2e-4, mode
-        assert np.abs(q0 - q1).max() < 2e-5, mode
+        assert np.abs(x0 - x1).max() < tol, mode
+        assert np.abs(q0 - q1).max() < (5e-3 if tol > 2e-4 and mode == "pcr"
+                                        and case == "defaults" else 0.1 * tol), mode
         assert np.array_equal(f0, f1), mode
         assert np.array_equal(np.linalg.norm(c0, axis=1) > 0.5,
                               np.linalg.norm(c1, axis=1) > 0.5), mode

@@ -75,6 +75,7 @@ class Params:
     coax_inner: int  # device running inside the other (the wire), -1: no coaxial pair
     coax_outer: int  # the device around it (the catheter)
     shape_rate: float  # 1/s: how fast a reset rod's tip regains its rest curvature
+    max_step: float  # mm: largest vertex move of one rod solve (the step is scaled); <= 0: off
 
 
 # ---------------------------------------------------------------------------------------------
@@ -699,7 +700,8 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     j's Jacobians and solution and row j - 1's (zeros for j = 0), with the wall's hold (the
     normal frozen as in the solve). There is no release here: contain_vertices sets every
     vertex's contact normal before the next solve (a release written here was never read:
-    removing it left runs bit-identical)."""
+    removing it left runs bit-identical; a unilateral release that contain_vertices did read,
+    tried in the sixth session, changed nothing measurable on the scripted A2L pair)."""
     beta = wall_hold(params, d)
     dls = top3_d(dl)
     dlb = bottom3_d(dl)
@@ -717,6 +719,50 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     dth = wt_j * (wp.transpose(js) * dls + wp.transpose(ba) * dlb
                   + wp.transpose(bb_prev) * dlb_prev)
     q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))
+
+
+@wp.func
+def step_move(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
+              contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+              vb: int, j: int, n: int, l_in: float, l_out: float, inv_l: wp.float64,
+              dls: wp.vec3d, inv_l_prev: wp.float64, dls_prev: wp.vec3d):
+    """|dx| of vertex j for the stretch parts of rows j and j - 1 (apply_row's position
+    update, without applying it)."""
+    if slaved[vb + j] != 0:
+        return D0
+    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
+        dev, params, d, u[vb + j], l_in, l_out))
+    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
+    beta = wall_hold(params, d)
+    nrm = wp.vec3d(contact_normal[vb + j])
+    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
+        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
+    return wp.length(dx)
+
+
+@wp.func
+def rod_step_scale(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
+                   contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                   vb: int, sb: int, n: int, l_in: float, l_out: float,
+                   dlam: wp.array(dtype=wp.spatial_vectord)):
+    """The damped step of one rod solve (SolverConfig.max_step): 1, or max_step over the
+    largest vertex move of the undamped update, so that the whole update (every dlambda,
+    hence every dx and dtheta) is scaled by one factor and no vertex moves further."""
+    if params.max_step <= 0.0 or d != params.coax_inner:
+        return D1
+    big = D0
+    inv_lp = D0
+    dlsp = wp.vec3d()
+    for j in range(n - 1):
+        inv_lj = D1 / F64(u[vb + j + 1] - u[vb + j])
+        dlsj = top3_d(dlam[sb + j])
+        big = wp.max(big, step_move(dev, d, params, u, contact_normal, slaved, vb, j, n,
+                                    l_in, l_out, inv_lj, dlsj, inv_lp, dlsp))
+        inv_lp = inv_lj
+        dlsp = dlsj
+    if big > F64(params.max_step):
+        return F64(params.max_step) / big
+    return D1
 
 
 @wp.kernel
@@ -775,6 +821,8 @@ def solve_rods(
         dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
         scratch_y[sb + j] = dl
         dl_next = dl
+    scale = rod_step_scale(dev, d, params, u, contact_normal, slaved, vb, sb, n, l_in, l_out,
+                           scratch_y)
     # apply the update; Jacobians of block j are taken before q_j moves
     bb_prev = wp.mat33d()
     dlb_prev = wp.vec3d()
@@ -783,7 +831,7 @@ def solve_rods(
     for j in range(ns):
         bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
                             shape, inner_shape, laid_rest)
-        dl = scratch_y[sb + j]
+        dl = scale * scratch_y[sb + j]
         lam[sb + j] = lam[sb + j] + dl
         apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
                   bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev)

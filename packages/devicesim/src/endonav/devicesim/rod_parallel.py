@@ -45,6 +45,7 @@ import warp as wp
 
 from endonav.devicesim.rod_kernels import (
     D0,
+    D1,
     BlockJacobian,
     Devices,
     Layout,
@@ -57,6 +58,7 @@ from endonav.devicesim.rod_kernels import (
     eliminate_row,
     inverse66_d,
     rod_context,
+    rod_step_scale,
     top3_d,
     unpack_rods,
 )
@@ -223,16 +225,13 @@ def pcr_finish(
     d_in: wp.array(dtype=wp.spatial_vectord),
     binv_in: wp.array(dtype=wp.spatial_matrixd),
     dlam: wp.array(dtype=wp.spatial_vectord),
-    lam: wp.array(dtype=wp.spatial_vectord),
 ):
-    """Every row decoupled: dlambda_j = B_j^-1 D_j; lambda += dlambda."""
+    """Every row decoupled: dlambda_j = B_j^-1 D_j (lambda += dlambda in apply_updates)."""
     tid = wp.tid()
     e, d, j = segment_owner(layout, dev, tid)
     if skip_segment(params, fault, e, d, phase):
         return
-    dl = binv_in[tid] * d_in[tid]
-    dlam[tid] = dl
-    lam[tid] = lam[tid] + dl
+    dlam[tid] = binv_in[tid] * d_in[tid]
 
 
 @wp.func
@@ -414,11 +413,11 @@ def twisted_back(
     rhs: wp.array(dtype=wp.spatial_vectord),
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     dlam: wp.array(dtype=wp.spatial_vectord),
-    lam: wp.array(dtype=wp.spatial_vectord),
 ):
     """The substitution half, two threads per rod: each solves the middle row (the same
     numbers on both sides), then side 0 walks back up (x_j = y_j - G_j x_{j+1}) and side 1
-    down (x_j = z_j - H_j x_{j-1}); dlambda into ``dlam``, lambda += dlambda. Nothing read
+    down (x_j = z_j - H_j x_{j-1}); dlambda into ``dlam`` (lambda += dlambda in apply_updates).
+    Nothing read
     here is written here, so the two sides need no ordering. Side 0 owns the middle row."""
     e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
     if skip_segment(params, fault, e, d, phase):
@@ -434,11 +433,46 @@ def twisted_back(
             j = m + 1 + k
         x_j = rhs[sb + j] - scratch_g[sb + j] * x_next
         dlam[sb + j] = x_j
-        lam[sb + j] = lam[sb + j] + x_j
         x_next = x_j
     if side == 0:
         dlam[sb + m] = x_mid
-        lam[sb + m] = lam[sb + m] + x_mid
+
+
+@wp.kernel
+def step_scales(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    fault: wp.array(dtype=wp.int32),
+    rods: RodArrays,
+    phase: int,
+    dlam: wp.array(dtype=wp.spatial_vectord),
+    scale: wp.array(dtype=wp.float64),
+):
+    """Each rod's damped-step factor (``rod_kernels.rod_step_scale``, SolverConfig.max_step)
+    from its solved dlambda, for apply_updates. One thread per rod."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    if skip_segment(params, fault, e, d, phase):
+        return
+    l_in, l_out = pair_lengths(layout, params, rods.inserted, e)
+    scale[rod] = rod_step_scale(
+        dev, d, params, rods.u, rods.contact_normal, rods.slaved,
+        e * layout.vertices_per_env + dev.vertex_offset[d],
+        e * layout.segments_per_env + dev.segment_offset[d], dev.n_vertices[d], l_in, l_out,
+        dlam)
+
+
+@wp.func
+def pair_lengths(layout: Layout, params: Params, inserted: wp.array(dtype=float), e: int):
+    """The inner and outer device's inserted lengths of env e (zeros without a pair)."""
+    l_in = float(0.0)
+    l_out = float(0.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
+    return l_in, l_out
 
 
 @wp.kernel
@@ -456,9 +490,12 @@ def apply_updates(
     phase: int,
     dlam: wp.array(dtype=wp.spatial_vectord),
     jac: RowJacobians,
+    lam: wp.array(dtype=wp.spatial_vectord),
+    scale: wp.array(dtype=wp.float64),
 ):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, with
-    the wall's hold of ``solve_rods`` (the proximal vertex stays pinned)."""
+    the wall's hold of ``solve_rods`` (the proximal vertex stays pinned), dlambda scaled by
+    the rod's damped-step factor (step_scales); lambda += the scaled dlambda."""
     tid = wp.tid()
     e, d, j = segment_owner(layout, dev, tid)
     if skip_segment(params, fault, e, d, phase):
@@ -466,20 +503,20 @@ def apply_updates(
     n = dev.n_vertices[d]
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     sb = e * layout.segments_per_env + dev.segment_offset[d]
-    l_in = float(0.0)
-    l_out = float(0.0)
-    if params.coax_inner >= 0:
-        l_in = inserted[e * layout.n_devices + params.coax_inner]
-        l_out = inserted[e * layout.n_devices + params.coax_outer]
-    dl = dlam[tid]
+    l_in, l_out = pair_lengths(layout, params, inserted, e)
+    f = D1
+    if params.max_step > 0.0:
+        f = scale[e * layout.n_devices + d]
+    dl = f * dlam[tid]
+    lam[tid] = lam[tid] + dl
     inv_l_prev = D0
     dls_prev = wp.vec3d()
     dlb_prev = wp.vec3d()
     bb_prev = wp.mat33d()
     if j > 0:
         inv_l_prev = jac.inv_l[tid - 1]
-        dls_prev = top3_d(dlam[tid - 1])
-        dlb_prev = bottom3_d(dlam[tid - 1])
+        dls_prev = f * top3_d(dlam[tid - 1])
+        dlb_prev = f * bottom3_d(dlam[tid - 1])
         bb_prev = jac.bb[tid - 1]
     apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
               jac.inv_l[tid], jac.js[tid], jac.ba[tid], dl, inv_l_prev, dls_prev, dlb_prev,

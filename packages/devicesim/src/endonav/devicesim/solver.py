@@ -52,8 +52,10 @@ class SolverConfig:
     # segment length / rest length: at or beyond max_stretch at the end of a control step, or
     # max_substep_stretch inside it, flags the environment. A tip vertex projected back out
     # of the wall stretches its segment to 1.5-3x for a substep or two, and the rod restores
-    # it before the step ends (README, Faults): flagging those at 1.5 reset healthy episodes
-    max_stretch: float = 1.5
+    # it (README, Faults): flagging those at 1.5 reset healthy episodes. Sixth session: with
+    # the damped step below, what is left at a step's end is such a transient on the wire's
+    # free part (1.5-2.3x on 6% of the scripted pair's A2L env-steps); 2.5 lets those run on
+    max_stretch: float = 2.5
     max_substep_stretch: float = 4.0
     # how strongly a vertex touching the wall is held along the wall normal inside the rod
     # solve (constraint filtering: inverse mass w (I - beta n n^T)); 1.0 made the linearised
@@ -62,8 +64,9 @@ class SolverConfig:
     # the hold of the inner device of a coaxial pair (the wire) where it differs (None: the
     # same). Its free part beyond the catheter is a short lever for which a stiff hold is
     # still well conditioned: 0.999 made the scripted pair's A2 episodes last 4.4 s before
-    # their fault instead of 0.8 s (README, Limits); not a default: they still all fault
-    inner_contact_filter: float | None = None
+    # their fault instead of 0.8 s; with max_step and max_stretch 2.5 the default since the
+    # sixth session (README, Faults: the three together took the pair's faults to ~0)
+    inner_contact_filter: float | None = 0.999
     # s: after a reset a rod's rest shape moves from the shape it was laid in to its own over
     # this time (relax_envs; a laid rod springing back in one substep tore segments: README)
     shape_relax_time: float = 0.5
@@ -86,6 +89,13 @@ class SolverConfig:
     pcr_max_envs: int = 1024  # H100: pcr 1.3x (wire) and 1.05x (pair) faster at 1024 envs
     # H100, wire (fifth session): blocks 1.64x thomas at 4096 envs, 0.85x at 16,384
     blocks_max_envs: int = 4096
+    # mm: the damped step. One rod solve is a Newton step of the linearised constraints; from
+    # a bent, wall-pressed state it swung the coaxial wire's free tip 5-12 mm through the
+    # wall in one iteration, and the projection back tore the tip segment. Each rod's whole
+    # update (every dlambda) is scaled so that no vertex moves more than this per solve
+    # (rod_kernels.rod_step_scale); the rest comes in the next iterations and substeps
+    # (0.5 mm per 1/300 s is 150 mm/s, ~4x the fastest commanded push). 0: off
+    max_step: float = 0.5
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
@@ -100,7 +110,7 @@ class SolverConfig:
             if int(getattr(self, key)) < 1:
                 raise ValueError(f"SolverConfig: {key} must be >= 1")
         for key in ("damping", "angular_damping", "max_speed", "max_stretch",
-                    "max_substep_stretch", "shape_relax_time"):
+                    "max_substep_stretch", "shape_relax_time", "max_step"):
             v = float(getattr(self, key))
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"SolverConfig: {key} = {v!r} must be finite and >= 0")
@@ -195,6 +205,8 @@ class SolverCosseratDirect:
                 self._jac.ba = wp.zeros(ns, dtype=wp.mat33d)
                 self._jac.bb = wp.zeros(ns, dtype=wp.mat33d)
                 self._jac.inv_l = wp.zeros(ns, dtype=wp.float64)
+                # per rod: the damped-step factor (rp.step_scales, SolverConfig.max_step)
+                self._scale = wp.ones(m.n_envs * m.n_devices, dtype=wp.float64)
         self._params_dt = None
         self._params = None
         self._recorded = None  # CPU: (state, control, dt, a substep's launches, the step end's)
@@ -218,6 +230,7 @@ class SolverCosseratDirect:
             p.coax_outer = int(outer)
             relax = self.config.shape_relax_time
             p.shape_rate = 1.0e9 if relax <= 0 else 1.0 / relax
+            p.max_step = float(self.config.max_step)
             self._params, self._params_dt = p, dt_sub
         return self._params
 
@@ -348,16 +361,20 @@ class SolverCosseratDirect:
                     *sets[level % 2], *sets[(level + 1) % 2]])
             last = sets[self._pcr_levels % 2]
             launch(rp.pcr_finish, n_seg, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y, self._lam])
+                m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y])
         elif self.rod_solver == "blocks":
             launch(rp.twisted_sweep, rods2, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g])
         if not pcr:
             launch(rp.twisted_back, rods2, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y, self._lam])
+                m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y])
+        if self.config.max_step > 0:
+            launch(rp.step_scales, m.n_envs * m.n_devices, device=dev, inputs=[
+                m.layout, m.dev, p, s.fault, rods, phase, self._y, self._scale])
         launch(rp.apply_updates, n_seg, device=dev, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
-            s.orientations, self._contact_normal, self._slaved, phase, self._y, jac])
+            s.orientations, self._contact_normal, self._slaved, phase, self._y, jac,
+            self._lam, self._scale])
 
     def _rod_arrays(self, s: State) -> rk.RodArrays:
         """The rod-solve kernels' arrays of State ``s`` (built again only when one of them is
