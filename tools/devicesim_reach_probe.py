@@ -147,6 +147,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trace", type=float, default=0.0, metavar="RATIO",
                     help="trace faulting steps kernel by kernel (first launch past RATIO "
                          "stretch, e.g. 1.25); 0: off")
+    ap.add_argument("--catheter-lead", action="store_true",
+                    help="scripted: the catheter leads at turns (ScriptedPolicy.catheter_lead)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
 
@@ -173,7 +175,7 @@ def main(argv=None) -> int:
     if args.policy == "scripted":
         from endonav.devicesim.scripted import ScriptedPolicy
 
-        policy = ScriptedPolicy()
+        policy = ScriptedPolicy(catheter_lead=args.catheter_lead)
     rng = np.random.default_rng(args.seed)
     visited = [set() for _ in range(n)]
     successes = faults = episodes = 0

@@ -25,7 +25,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from endonav.devicesim.env import NavVecEnv
+from endonav.devicesim.env import MAX_TRANSLATION_MM_S, NavVecEnv
+from endonav.devicesim.solver import CONTROL_DT
 
 
 class RandomPolicy:
@@ -45,9 +46,11 @@ class ScriptedPolicy:
     def __init__(self, push: float = 0.8, slow: float = 0.35, pull: float = -0.6,
                  turn: float = 0.5, approach_mm: float = 15.0,
                  catheter_gap_mm: float = 10.0, aim: bool = True, aim_mm: float = 10.0,
-                 retract_steps: int = 4) -> None:
+                 retract_steps: int = 4, catheter_lead: bool = False,
+                 lead_gap_mm: float = -1.0) -> None:
         self.push, self.slow, self.pull, self.turn = push, slow, pull, turn
         self.approach_mm, self.catheter_gap_mm = approach_mm, catheter_gap_mm
+        self.catheter_lead, self.lead_gap_mm = bool(catheter_lead), float(lead_gap_mm)
         self.aim, self.aim_mm, self.retract_steps = bool(aim), float(aim_mm), int(retract_steps)
         self._plan_env: NavVecEnv | None = None
         self._retract: torch.Tensor | None = None  # per env: extra pull-back steps left
@@ -111,9 +114,9 @@ class ScriptedPolicy:
         self._retract = r
         forward = ~wrong & (r == 0)
         search = torch.full_like(s, self.turn)
+        aim_at = (self._aim_point[tb, b], self._avoid_point[tb, b], self._has_avoid[tb, b])
         if self.aim:
-            search = self._aim_turn(env, self._aim_point[tb, b], self._avoid_point[tb, b],
-                                    self._has_avoid[tb, b])
+            search = self._aim_turn(env, *aim_at, env._wire)
         wire_t = torch.where(forward, torch.where(near_turn, self.slow, self.push), self.pull)
         wire_r = torch.where(forward, torch.where(near_turn, search, 0.0),
                              torch.full_like(s, self.turn))
@@ -124,15 +127,28 @@ class ScriptedPolicy:
             gap = env._ins[:, 0] - env._ins[:, 1]
             a[:, 2] = torch.where(gap > self.catheter_gap_mm, wire_t.clamp_min(0.0) + 0.2,
                                   torch.minimum(wire_t, torch.zeros_like(wire_t)))
+            if self.catheter_lead:
+                # at a turn the catheter leads: the wire is kept lead_gap_mm behind its tip
+                # (inside it) and the catheter's curved tip is aimed and pushed
+                lead = forward & near_turn
+                nc = env.specs[1].n_vertices
+                off = env.model.vertex_offsets[1]
+                c_turn = self._aim_turn(env, *aim_at, slice(off, off + nc))
+                step_mm = MAX_TRANSLATION_MM_S * CONTROL_DT  # one control step at speed 1
+                w_lead = (self.slow + (self.lead_gap_mm - gap) / step_mm).clamp(-1.0, 1.0)
+                a[:, 0] = torch.where(lead, w_lead, a[:, 0])
+                a[:, 1] = torch.where(lead, 0.0, a[:, 1])
+                a[:, 2] = torch.where(lead, self.slow, a[:, 2])
+                a[:, 3] = torch.where(lead, c_turn, 0.0)
         return a
 
     def _aim_turn(self, env: NavVecEnv, aim: torch.Tensor, avoid: torch.Tensor,
-                  has_avoid: torch.Tensor) -> torch.Tensor:
-        """Rotation action in [-1, 1] turning the angled tip's bend towards ``aim`` [E, 3] and
-        away from ``avoid`` (the sibling branches' points, where ``has_avoid``): directions
-        taken normal to the shaft, unit length, then added."""
-        x = env._pos[:, env._wire]
-        u = env._mat[:, env._wire]
+                  has_avoid: torch.Tensor, device: slice) -> torch.Tensor:
+        """Rotation action in [-1, 1] turning the angled tip of ``device`` (its vertex slice)
+        towards ``aim`` [E, 3] and away from ``avoid`` (the sibling branches' points, where
+        ``has_avoid``): directions taken normal to the shaft, unit length, then added."""
+        x = env._pos[:, device]
+        u = env._mat[:, device]
         k = torch.searchsorted(u.contiguous(), torch.full_like(u[:, :1], 6.0)).clamp(
             1, u.shape[1] - 2)[:, 0]
         rows = torch.arange(x.shape[0], device=x.device)
