@@ -44,6 +44,8 @@ def main(argv=None):
                     help="segment length / rest length that flags a fault (SolverConfig)")
     ap.add_argument("--length-passes", type=int, default=None,
                     help="SolverConfig.length_passes (pairs of segment-length passes)")
+    ap.add_argument("--solver", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="more SolverConfig overrides, applied last (e.g. max_step=0)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -61,6 +63,15 @@ def main(argv=None):
                                        else args.max_stretch),
                           length_passes=(base.length_passes if args.length_passes is None
                                          else args.length_passes))
+    if args.solver:
+        import dataclasses
+
+        try:
+            extra = SolverConfig.from_overrides(args.solver)
+        except ValueError as exc:
+            ap.error(f"--solver: {exc}")
+        config = dataclasses.replace(config, **{
+            k: getattr(extra, k) for k in (kv.partition("=")[0] for kv in args.solver)})
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
                   max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)
