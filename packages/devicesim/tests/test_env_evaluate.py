@@ -56,3 +56,27 @@ def test_fluoroscopy_frames_show_dark_devices_and_write_png_and_gif(tmp_path):
     assert frames[0].astype(int).sum() < r.frame().astype(int).sum()
     assert save_png(frames[0], tmp_path / "f.png").stat().st_size > 0
     assert save_gif(frames, tmp_path / "f.gif").stat().st_size > 0
+
+
+def test_scripted_aim_turns_the_tip_bend_towards_the_target_and_by_the_retry_offset():
+    """ScriptedPolicy._aim_turn by hand: a shaft along +z with its tip bent towards +x and the
+    aim point off to +y is a +90 degree turn about the shaft (action +1); an offset of -90
+    degrees makes it 0 and one of 180 degrees -90 (action -1, the angle wrapped to [-pi, pi])."""
+    import math
+    from types import SimpleNamespace
+
+    import torch
+
+    n = 12
+    x = torch.zeros((1, n, 3))
+    x[0, 1:, 2] = -torch.arange(n - 1, dtype=torch.float32)
+    x[0, 0] = x[0, 1] + torch.tensor([1.0, 0.0, 1.0]) / math.sqrt(2.0)
+    u = torch.arange(n, dtype=torch.float32)[None]
+    fake = SimpleNamespace(_pos=x, _mat=u)
+    aim = x[:, 0] + torch.tensor([[0.0, 5.0, 0.0]])
+    none = torch.zeros(1, dtype=torch.bool)
+    pol = ScriptedPolicy()
+    turn = [float(pol._aim_turn(fake, aim, aim, none, slice(0, n),
+                                None if o is None else torch.tensor([o]))[0])
+            for o in (None, -math.pi / 2, math.pi)]
+    assert np.allclose(turn, [1.0, 0.0, -1.0], atol=1e-5)

@@ -15,12 +15,22 @@ location). Its rule, per step:
   bifurcation. (Without aiming and the extra pull-back, A2L / A2R episodes spent all 450 steps
   going aorta -> left subclavian -> aorta: in the arch the wire hugs the outer curve, where
   the LSA leaves first.)
+- the search: each new wrong turn draws, per environment, an offset uniform in
+  +-``retry_spread`` (default pi) about the shaft that the next attempts' aim is turned by, so
+  a failed approach is not repeated exactly (sixth session: with it the scripted pair's tips
+  passed the LSA into the aortic arch in 8 of 8 A2L envs of patient_002, 0 of 8 without).
+  ``seed`` seeds the draws; ``retry_spread=0`` is the deterministic policy of before.
+- ``catheter_lead`` (off; experimental): near a turn the wire is drawn ``lead_gap_mm`` inside
+  the catheter and the catheter's curved tip is aimed and pushed instead (it did not get past
+  the LSA either).
 
 It shows what the simulator allows (a subtask it cannot solve is suspicious: physics or task)
 and gives a reference success rate per subtask; it is not a controller for the real robot.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import torch
@@ -47,10 +57,15 @@ class ScriptedPolicy:
                  turn: float = 0.5, approach_mm: float = 15.0,
                  catheter_gap_mm: float = 10.0, aim: bool = True, aim_mm: float = 10.0,
                  retract_steps: int = 4, catheter_lead: bool = False,
-                 lead_gap_mm: float = -1.0) -> None:
+                 lead_gap_mm: float = -1.0, retry_spread: float = math.pi, seed: int = 0) -> None:
         self.push, self.slow, self.pull, self.turn = push, slow, pull, turn
         self.approach_mm, self.catheter_gap_mm = approach_mm, catheter_gap_mm
         self.catheter_lead, self.lead_gap_mm = bool(catheter_lead), float(lead_gap_mm)
+        # after each wrong turn the next attempt aims this far off (uniform in +-retry_spread
+        # rad about the shaft, per env): a search instead of the same attempt again
+        self.retry_spread = float(retry_spread)
+        self._gen = torch.Generator().manual_seed(int(seed))
+        self._offset: torch.Tensor | None = None
         self.aim, self.aim_mm, self.retract_steps = bool(aim), float(aim_mm), int(retract_steps)
         self._plan_env: NavVecEnv | None = None
         self._retract: torch.Tensor | None = None  # per env: extra pull-back steps left
@@ -109,6 +124,14 @@ class ScriptedPolicy:
         if self._retract is None or self._retract.shape[0] != env.num_envs:
             self._retract = torch.zeros(env.num_envs, dtype=torch.int64, device=env.torch_device)
         r = torch.where(env._steps == 0, 0, self._retract)  # a new episode starts fresh
+        if self._offset is None or self._offset.shape[0] != env.num_envs:
+            self._offset = torch.zeros(env.num_envs, device=env.torch_device)
+        off = torch.where(env._steps == 0, 0.0, self._offset)
+        if self.retry_spread > 0:  # a new wrong turn: the next attempt aims elsewhere
+            new_wrong = wrong & (r == 0)
+            draw = (torch.rand(env.num_envs, generator=self._gen) * 2.0 - 1.0).to(off.device)
+            off = torch.where(new_wrong, draw * self.retry_spread, off)
+        self._offset = off
         # in a wrong branch: arm the extra pull-back; back on the way: count it down
         r = torch.where(wrong, self.retract_steps, (r - 1).clamp_min(0))
         self._retract = r
@@ -116,7 +139,7 @@ class ScriptedPolicy:
         search = torch.full_like(s, self.turn)
         aim_at = (self._aim_point[tb, b], self._avoid_point[tb, b], self._has_avoid[tb, b])
         if self.aim:
-            search = self._aim_turn(env, *aim_at, env._wire)
+            search = self._aim_turn(env, *aim_at, env._wire, off)
         wire_t = torch.where(forward, torch.where(near_turn, self.slow, self.push), self.pull)
         wire_r = torch.where(forward, torch.where(near_turn, search, 0.0),
                              torch.full_like(s, self.turn))
@@ -132,8 +155,8 @@ class ScriptedPolicy:
                 # (inside it) and the catheter's curved tip is aimed and pushed
                 lead = forward & near_turn
                 nc = env.specs[1].n_vertices
-                off = env.model.vertex_offsets[1]
-                c_turn = self._aim_turn(env, *aim_at, slice(off, off + nc))
+                first = env.model.vertex_offsets[1]
+                c_turn = self._aim_turn(env, *aim_at, slice(first, first + nc), off)
                 step_mm = MAX_TRANSLATION_MM_S * CONTROL_DT  # one control step at speed 1
                 w_lead = (self.slow + (self.lead_gap_mm - gap) / step_mm).clamp(-1.0, 1.0)
                 a[:, 0] = torch.where(lead, w_lead, a[:, 0])
@@ -143,10 +166,12 @@ class ScriptedPolicy:
         return a
 
     def _aim_turn(self, env: NavVecEnv, aim: torch.Tensor, avoid: torch.Tensor,
-                  has_avoid: torch.Tensor, device: slice) -> torch.Tensor:
+                  has_avoid: torch.Tensor, device: slice,
+                  offset: torch.Tensor | None = None) -> torch.Tensor:
         """Rotation action in [-1, 1] turning the angled tip of ``device`` (its vertex slice)
         towards ``aim`` [E, 3] and away from ``avoid`` (the sibling branches' points, where
-        ``has_avoid``): directions taken normal to the shaft, unit length, then added."""
+        ``has_avoid``): directions taken normal to the shaft, unit length, then added; the
+        target direction turned by ``offset`` [E] rad about the shaft if given."""
         x = env._pos[:, device]
         u = env._mat[:, device]
         k = torch.searchsorted(u.contiguous(), torch.full_like(u[:, :1], 6.0)).clamp(
@@ -163,6 +188,8 @@ class ScriptedPolicy:
         want = lateral(aim) - has_avoid[:, None].to(x.dtype) * lateral(avoid)
         ang = torch.atan2((t_shaft * torch.cross(bend, want, dim=1)).sum(1),
                           (bend * want).sum(1))
+        if offset is not None:
+            ang = torch.remainder(ang + offset + torch.pi, 2.0 * torch.pi) - torch.pi
         return (ang / (0.5 * torch.pi)).clamp(-1.0, 1.0)
 
 
