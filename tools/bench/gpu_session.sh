@@ -6,9 +6,9 @@
 # A fresh machine compiles the Warp kernels first (rod_kernels 51 s on an H100): the first part
 # of a session needs the longer limit; later calls on the same warm machine reuse the cache.
 # PARTS: any of "sim env agents" (default: all); SIM_DEVICES: "wire wire+catheter" (default);
-# SIM_RUNS: solver:envs,... per sim run (default "twisted:1024,4096,16384
-# thomas:4096,16384 blocks:1024,4096 pcr:1,64,1024"; blocks vs thomas was measured on the H100
-# in the fifth session, twisted not yet).
+# SIM_RUNS: solver:envs,... per sim run (default "thomas:4096,16384 blocks:1024,4096
+# pcr:1,64,1024"; blocks vs thomas was measured on the H100 in the fifth session; twisted is
+# left out: its kernel module did not compile within 190 s on the H100, sixth session).
 # One 600 s command holds about three sim runs, so on one warm machine make three calls:
 #   PARTS=sim SIM_DEVICES=wire;  PARTS=sim SIM_DEVICES=wire+catheter;  PARTS="env agents"
 set -u
@@ -35,7 +35,7 @@ sim() {  # devices solver envs...
 }
 if [[ " $PARTS " == *" sim "* ]]; then
   for D in ${SIM_DEVICES:-wire wire+catheter}; do
-    for RUN in ${SIM_RUNS:-twisted:1024,4096,16384 thomas:4096,16384 blocks:1024,4096 pcr:1,64,1024}; do
+    for RUN in ${SIM_RUNS:-thomas:4096,16384 blocks:1024,4096 pcr:1,64,1024}; do
       IFS=, read -r -a ENVS <<< "${RUN#*:}"
       sim "$D" "${RUN%%:*}" "${ENVS[@]}"
     done
