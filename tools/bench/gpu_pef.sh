@@ -20,6 +20,9 @@ O=${OUT:-/tmp/gpu-pef}
 python3 -m pip install -q --no-index --no-deps --target /tmp/gym .whl/*.whl 2>/dev/null
 S=$PWD/packages
 export PYTHONPATH=/tmp/pef-ray:/tmp/gym:$S/vessel_builder/src:$S/devicesim/src:$S/agents/src:$S/pef/src:${PYTHONPATH:-}
+# kernels compiled ahead of time on the dev machine (tools/precompile_cuda.py; carry
+# .cache/warp-cuda): the modules load "(cached)" instead of ~75 s of NVRTC
+[ -d .cache/warp-cuda ] && export WARP_CACHE_PATH=$PWD/.cache/warp-cuda
 python3 -c "import warp, ray, gymnasium; print('warp', warp.__version__, 'ray', ray.__version__)" || exit 1
 nvidia-smi --query-gpu=name --format=csv,noheader
 left=$((LIMIT - SECONDS - 20))

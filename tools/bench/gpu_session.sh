@@ -19,6 +19,9 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 python3 -m pip install -q --no-index --no-deps --target /tmp/gym .whl/*.whl
 S=$PWD/packages
 export PYTHONPATH=/tmp/gym:$S/vessel_builder/src:$S/devicesim/src:$S/agents/src:$S/pef/src:${PYTHONPATH:-}
+# kernels compiled ahead of time on the dev machine (tools/precompile_cuda.py; carry
+# .cache/warp-cuda): the modules load "(cached)" instead of ~75 s of NVRTC
+[ -d .cache/warp-cuda ] && export WARP_CACHE_PATH=$PWD/.cache/warp-cuda
 part() {  # limit name command...
   local lim=$1 name=$2; shift 2
   echo "=== $name $(date -u +%T) (limit ${lim}s)"
