@@ -417,8 +417,8 @@ def twisted_back(
     """The substitution half, two threads per rod: each solves the middle row (the same
     numbers on both sides), then side 0 walks back up (x_j = y_j - G_j x_{j+1}) and side 1
     down (x_j = z_j - H_j x_{j-1}); dlambda into ``dlam`` (lambda += dlambda in apply_updates).
-    Nothing read
-    here is written here, so the two sides need no ordering. Side 0 owns the middle row."""
+    Nothing read here is written here, so the two sides need no ordering. Side 0 owns the
+    middle row."""
     e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
     if skip_segment(params, fault, e, d, phase):
         return

@@ -91,10 +91,12 @@ class SolverConfig:
     blocks_max_envs: int = 4096
     # mm: the damped step. One rod solve is a Newton step of the linearised constraints; from
     # a bent, wall-pressed state it swung the coaxial wire's free tip 5-12 mm through the
-    # wall in one iteration, and the projection back tore the tip segment. Each rod's whole
-    # update (every dlambda) is scaled so that no vertex moves more than this per solve
-    # (rod_kernels.rod_step_scale); the rest comes in the next iterations and substeps
-    # (0.5 mm per 1/300 s is 150 mm/s, ~4x the fastest commanded push). 0: off
+    # wall in one iteration, and the projection back tore the tip segment. The inner
+    # device's whole update (every dlambda) is scaled so that no vertex moves more than this
+    # per solve (rod_kernels.rod_step_scale); the rest comes in the next iterations and
+    # substeps (0.5 mm per 1/300 s is 150 mm/s, ~4x the fastest commanded push). Other rods
+    # are not damped: on every rod it kept the quasi-static beam tests' solves from undoing
+    # their large predictions (the beam tore). 0: off
     max_step: float = 0.5
 
     def __post_init__(self) -> None:
