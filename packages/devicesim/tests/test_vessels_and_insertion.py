@@ -17,6 +17,7 @@ from endonav.devicesim import (
     reset_envs,
 )
 from endonav.devicesim import rod_kernels as rk
+from endonav.devicesim.solver import CONTROL_DT
 
 
 def y_tree():
@@ -412,6 +413,33 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
     assert SolverCosseratDirect(b.finalize("cpu")).rod_solver == "thomas"
     with pytest.raises(ValueError, match="rod_solver"):
         SolverConfig(rod_solver="cholesky")
+
+
+@pytest.mark.parametrize("mode", ["thomas", "pcr"])
+def test_the_damped_step_caps_the_inner_wire_move_of_one_solve(mode):
+    """SolverConfig.max_step: the coaxial wire's free 21 mm bent 1 mm out of shape at the tip
+    (linearly to 0 over 10 vertices) is pulled back by one phase-2 rod solve by 0.86 mm at the
+    worst vertex undamped; with max_step 0.1 no vertex moves more than 0.1 mm (the Thomas
+    kernel and the per-rod step_scales kernel of the parallel path), and the catheter, not
+    solved in phase 2, does not move at all."""
+    moves = {}
+    for max_step in (0.0, 0.1):
+        model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode,
+                                                                  max_step=max_step))
+        solver.step(state, state, control)
+        nv = model.vertices_per_env
+        x = state.positions.numpy().copy()  # a copy: on the CPU numpy() is a view
+        for e in range(model.n_envs):
+            x[e * nv:e * nv + 10, 2] += np.linspace(1.0, 0.1, 10, dtype=np.float32)
+        state.positions.assign(x)
+        solver._solve_rods(state, solver.params(CONTROL_DT / solver.config.substeps), 2,
+                           wp.launch)
+        d = np.linalg.norm(state.positions.numpy() - x, axis=1).reshape(model.n_envs, nv)
+        wire = model.devices[0].n_vertices
+        assert d[:, wire:].max() == 0.0
+        moves[max_step] = d[:, :wire].max()
+    assert moves[0.0] > 0.5
+    assert 0.099 < moves[0.1] <= 0.1 + 1e-5
 
 
 def test_length_passes_restore_a_segment_the_wall_projection_stretched():
