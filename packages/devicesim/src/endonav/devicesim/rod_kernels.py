@@ -630,6 +630,17 @@ def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int
 
 
 @wp.func
+def pair_lengths(layout: Layout, params: Params, inserted: wp.array(dtype=float), e: int):
+    """The inner and outer device's inserted lengths of env e (zeros without a pair)."""
+    l_in = float(0.0)
+    l_out = float(0.0)
+    if params.coax_inner >= 0:
+        l_in = inserted[e * layout.n_devices + params.coax_inner]
+        l_out = inserted[e * layout.n_devices + params.coax_outer]
+    return l_in, l_out
+
+
+@wp.func
 def rod_context(layout: Layout, params: Params, insertion_frame: wp.array(dtype=wp.quat),
                 rotation: wp.array(dtype=float), inserted: wp.array(dtype=float),
                 tip_shape: wp.array(dtype=float), e: int, rod: int):
@@ -637,12 +648,9 @@ def rod_context(layout: Layout, params: Params, insertion_frame: wp.array(dtype=
     (turned by the hub rotation), the inner and outer device's inserted lengths (0 without a
     coaxial pair), the rod's and the inner device's tip-shape ramps."""
     pin_q = insertion_frame[e] * wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), rotation[rod])
-    l_in = float(0.0)
-    l_out = float(0.0)
+    l_in, l_out = pair_lengths(layout, params, inserted, e)
     inner_shape = float(1.0)
     if params.coax_inner >= 0:
-        l_in = inserted[e * layout.n_devices + params.coax_inner]
-        l_out = inserted[e * layout.n_devices + params.coax_outer]
         inner_shape = tip_shape[e * layout.n_devices + params.coax_inner]
     return pin_q, l_in, l_out, tip_shape[rod], inner_shape
 

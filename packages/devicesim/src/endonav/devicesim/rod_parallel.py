@@ -57,6 +57,7 @@ from endonav.devicesim.rod_kernels import (
     bottom3_d,
     eliminate_row,
     inverse66_d,
+    pair_lengths,
     rod_context,
     rod_step_scale,
     top3_d,
@@ -462,17 +463,6 @@ def step_scales(
         e * layout.vertices_per_env + dev.vertex_offset[d],
         e * layout.segments_per_env + dev.segment_offset[d], dev.n_vertices[d], l_in, l_out,
         dlam)
-
-
-@wp.func
-def pair_lengths(layout: Layout, params: Params, inserted: wp.array(dtype=float), e: int):
-    """The inner and outer device's inserted lengths of env e (zeros without a pair)."""
-    l_in = float(0.0)
-    l_out = float(0.0)
-    if params.coax_inner >= 0:
-        l_in = inserted[e * layout.n_devices + params.coax_inner]
-        l_out = inserted[e * layout.n_devices + params.coax_outer]
-    return l_in, l_out
 
 
 @wp.kernel
