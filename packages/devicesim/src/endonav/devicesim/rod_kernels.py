@@ -697,6 +697,25 @@ def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3
 
 
 @wp.func
+def vertex_move(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
+                contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                vb: int, j: int, n: int, l_in: float, l_out: float, inv_l: wp.float64,
+                dls: wp.vec3d, inv_l_prev: wp.float64, dls_prev: wp.vec3d):
+    """dx of vertex j from the stretch parts of rows j and j - 1: the unconstrained update,
+    less the wall's held part of it (zero for a carried or pinned-by-slaving vertex)."""
+    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
+        dev, params, d, u[vb + j], l_in, l_out))
+    if slaved[vb + j] != 0:
+        w_free = D0
+    beta = wall_hold(params, d)
+    nrm = wp.vec3d(contact_normal[vb + j])
+    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
+    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
+        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
+    return dx
+
+
+@wp.func
 def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
               x: wp.array(dtype=wp.vec3), q: wp.array(dtype=wp.quat),
               contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
@@ -710,42 +729,15 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     vertex's contact normal before the next solve (a release written here was never read:
     removing it left runs bit-identical; a unilateral release that contain_vertices did read,
     tried in the sixth session, changed nothing measurable on the scripted A2L pair)."""
-    beta = wall_hold(params, d)
     dls = top3_d(dl)
     dlb = bottom3_d(dl)
-    # unconstrained update of vertex j, then the wall's part of it
-    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
-        dev, params, d, u[vb + j], l_in, l_out))
-    if slaved[vb + j] != 0:
-        w_free = D0
-    nrm = wp.vec3d(contact_normal[vb + j])
-    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
-    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
-        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
+    dx = vertex_move(dev, d, params, u, contact_normal, slaved, vb, j, n, l_in, l_out, inv_l,
+                     dls, inv_l_prev, dls_prev)
     x[vb + j] = x[vb + j] + wp.vec3(dx)
     wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
     dth = wt_j * (wp.transpose(js) * dls + wp.transpose(ba) * dlb
                   + wp.transpose(bb_prev) * dlb_prev)
     q[sb + j] = rotate_body(q[sb + j], wp.vec3(dth))
-
-
-@wp.func
-def step_move(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
-              contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
-              vb: int, j: int, n: int, l_in: float, l_out: float, inv_l: wp.float64,
-              dls: wp.vec3d, inv_l_prev: wp.float64, dls_prev: wp.vec3d):
-    """|dx| of vertex j for the stretch parts of rows j and j - 1 (apply_row's position
-    update, without applying it)."""
-    if slaved[vb + j] != 0:
-        return D0
-    w_free = D1 / F64(vertex_mass(dev, d, u, vb, j, n) * carried_mass_factor(
-        dev, params, d, u[vb + j], l_in, l_out))
-    dx = w_free * (inv_l * dls - inv_l_prev * dls_prev)
-    beta = wall_hold(params, d)
-    nrm = wp.vec3d(contact_normal[vb + j])
-    if beta > 0.0 and wp.length_sq(nrm) > D_HALF:
-        dx = dx - F64(beta) * wp.dot(nrm, dx) * nrm
-    return wp.length(dx)
 
 
 @wp.func
@@ -764,8 +756,9 @@ def rod_step_scale(dev: Devices, d: int, params: Params, u: wp.array(dtype=float
     for j in range(n - 1):
         inv_lj = D1 / F64(u[vb + j + 1] - u[vb + j])
         dlsj = top3_d(dlam[sb + j])
-        big = wp.max(big, step_move(dev, d, params, u, contact_normal, slaved, vb, j, n,
-                                    l_in, l_out, inv_lj, dlsj, inv_lp, dlsp))
+        big = wp.max(big, wp.length(vertex_move(dev, d, params, u, contact_normal, slaved,
+                                                vb, j, n, l_in, l_out, inv_lj, dlsj, inv_lp,
+                                                dlsp)))
         inv_lp = inv_lj
         dlsp = dlsj
     if big > F64(params.max_step):
