@@ -15,6 +15,10 @@ import warp as wp
 
 from endonav.devicesim.rod_kernels import Devices, Layout, device_of, vertex_mass, vertex_owner
 
+# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
+# the time (CUDA and CPU)
+wp.set_module_options({"enable_backward": False})
+
 DEEP_INSIDE = -1
 CONTACT_SKIN = wp.constant(0.02)  # mm: a vertex this close to the wall counts as touching
 CONTACT_RANGE = wp.constant(1.0)  # mm: points this close at a substep start get a contact plane

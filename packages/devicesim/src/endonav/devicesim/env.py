@@ -90,6 +90,10 @@ from endonav.devicesim.tasks import (
     episode_key,
 )
 
+# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
+# the time (CUDA and CPU)
+wp.set_module_options({"enable_backward": False})
+
 # paper, "Testbed": action bounds
 MAX_TRANSLATION_MM_S = 40.0
 MAX_ROTATION_DEG_S = 180.0

@@ -28,6 +28,10 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
+# the time (CUDA and CPU)
+wp.set_module_options({"enable_backward": False})
+
 
 @dataclass(frozen=True)
 class CenterlineGraph:

@@ -24,6 +24,10 @@ from __future__ import annotations
 
 import warp as wp
 
+# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
+# the time (CUDA and CPU)
+wp.set_module_options({"enable_backward": False})
+
 MAX_TIP_ARCS = 4
 
 

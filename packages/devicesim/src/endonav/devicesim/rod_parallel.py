@@ -64,6 +64,10 @@ from endonav.devicesim.rod_kernels import (
     unpack_rods,
 )
 
+# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
+# the time (CUDA and CPU)
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.struct
 class RowJacobians:
