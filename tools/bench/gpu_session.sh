@@ -9,6 +9,9 @@
 # SIM_RUNS: solver:envs,... per sim run (default "thomas:4096,16384 blocks:1024,4096
 # pcr:1,64,1024"; blocks vs thomas was measured on the H100 in the fifth session; twisted is
 # left out: its kernel module did not compile within 190 s on the H100, sixth session).
+# A run named "ref-SOLVER:envs" imports devicesim from $SIM_REF (a copy of another version's
+# packages/devicesim/src, carried; its CUDA modules precompiled into the same cache) instead:
+# an A/B of two versions of the code on the same card in the same command.
 # One 600 s command holds about three sim runs, so on one warm machine make three calls:
 #   PARTS=sim SIM_DEVICES=wire;  PARTS=sim SIM_DEVICES=wire+catheter;  PARTS="env agents"
 set -u
@@ -31,9 +34,10 @@ part() {  # limit name command...
 }
 L_SIM=${L_SIM:-130} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
 sim() {  # devices solver envs...
-  local d=$1 r=$2; shift 2
-  TAIL=7 part "$L_SIM" "sim_${d/+/_}_$r" python3 tools/bench/sim_throughput.py --device cuda:0 \
-    --devices "$d" --rod-solver "$r" --envs "$@" --steps 20 --kernels \
+  local d=$1 r=$2 pp=$PYTHONPATH; shift 2
+  if [[ $r == ref-* ]]; then pp=${SIM_REF:?SIM_REF: no reference devicesim src}:$pp; fi
+  TAIL=7 PYTHONPATH=$pp part "$L_SIM" "sim_${d/+/_}_$r" python3 tools/bench/sim_throughput.py \
+    --device cuda:0 --devices "$d" --rod-solver "${r#ref-}" --envs "$@" --steps 20 --kernels \
     --out "$O/sim_${d/+/_}_$r.json"
 }
 if [[ " $PARTS " == *" sim "* ]]; then

@@ -451,19 +451,24 @@ def inverse66_d(m: wp.spatial_matrixd):
 
 
 @wp.func
-def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, back: wp.spatial_matrixd,
-                  g_prev: wp.spatial_matrixd, y_prev: wp.spatial_vectord,
-                  fwd: wp.spatial_matrixd, first: bool):
-    """One block Thomas step: with S = B - K G' and r = D - K y' (K = ``back``, the coupling to
-    the row eliminated before; S = B, r = D for the ``first`` row), G = S^-1 F and y = S^-1 r
-    (F = ``fwd``, the coupling to the next row). Returns (G, y)."""
+def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
+                  v_prev: wp.spatial_vectord, fwd: wp.spatial_matrixd, first: bool):
+    """One block Thomas step: with S = B - P' and r = D - v' (P' = K G' and v' = K y' from
+    the row eliminated before, K its coupling to this row; S = B, r = D for the ``first``
+    row), G = S^-1 F and y = S^-1 r (F = ``fwd``, the coupling to the next row). Returns
+    (G, y, P, v) with P = F^T G and v = F^T y, the next row's corrections (its coupling back
+    to this row is F^T). Forming them here rather than in the next step keeps one 6x6 block
+    fewer alive across the loop (G' and F' are not carried)."""
     dmat = diag
     r = rhs
     if not first:
-        dmat = diag - back * g_prev
-        r = rhs - back * y_prev
+        dmat = diag - p_prev
+        r = rhs - v_prev
     dinv = inverse66_d(dmat)
-    return dinv * fwd, dinv * r
+    g = dinv * fwd
+    y = dinv * r
+    ft = wp.transpose(fwd)
+    return g, y, ft * g, ft * y
 
 
 @wp.func
@@ -804,19 +809,15 @@ def solve_rods(
 
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
                          shape, inner_shape, laid_rest)
-    g_prev = wp.spatial_matrixd()
-    y_prev = wp.spatial_vectord()
-    u_prev = wp.spatial_matrixd()  # U_{j-1}
+    p_prev = wp.spatial_matrixd()  # U_{j-1}^T G_{j-1}
+    v_prev = wp.spatial_vectord()  # U_{j-1}^T y_{j-1}
     for j in range(ns):
         a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                            slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
                                            l_out, shape, inner_shape, cur)
-        g_j, y_j = eliminate_row(a_jj, b_j, wp.transpose(u_prev), g_prev, y_prev, u_j, j == 0)
+        g_j, y_j, p_prev, v_prev = eliminate_row(a_jj, b_j, p_prev, v_prev, u_j, j == 0)
         scratch_g[sb + j] = g_j
         scratch_y[sb + j] = y_j
-        g_prev = g_j
-        y_prev = y_j
-        u_prev = u_j
         if j + 1 < ns:
             cur = nxt
     # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}

@@ -295,29 +295,21 @@ def twisted_sweep(
     e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
     if skip_segment(params, fault, e, d, phase):
         return
-    g_prev = wp.spatial_matrixd()
-    y_prev = wp.spatial_vectord()
+    p_prev = wp.spatial_matrixd()
+    v_prev = wp.spatial_vectord()
     count = m
     if side == 1:
         count = ns - 1 - m
     for k in range(count):
-        j = k  # side 0 walks down, side 1 up; "back" couples row j to the row eliminated
-        if side == 1:  # before it, "fwd" to the one after (A_j = C_{j-1}^T = upper[j-1]^T)
+        j = k  # side 0 walks down, side 1 up; "fwd" couples row j to the next one
+        fwd = upper[sb + j]
+        if side == 1:  # (A_j = C_{j-1}^T = upper[j-1]^T)
             j = ns - 1 - k
-        back = wp.spatial_matrixd()
-        fwd = wp.spatial_matrixd()
-        if side == 0:
-            fwd = upper[sb + j]
-            if k > 0:
-                back = wp.transpose(upper[sb + j - 1])
-        else:
             fwd = wp.transpose(upper[sb + j - 1])
-            if k > 0:
-                back = upper[sb + j]
-        g_prev, y_prev = eliminate_row(diag[sb + j], rhs[sb + j], back, g_prev, y_prev, fwd,
-                                       k == 0)
-        scratch_g[sb + j] = g_prev
-        rhs[sb + j] = y_prev
+        g, y, p_prev, v_prev = eliminate_row(diag[sb + j], rhs[sb + j], p_prev, v_prev, fwd,
+                                             k == 0)
+        scratch_g[sb + j] = g
+        rhs[sb + j] = y
 
 
 @wp.kernel
@@ -352,22 +344,21 @@ def twisted_fused_sweep(
     vb = e * layout.vertices_per_env + dev.vertex_offset[d]
     pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
                                                          rotation, inserted, tip_shape, e, rod)
-    g_prev = wp.spatial_matrixd()
-    y_prev = wp.spatial_vectord()
+    p_prev = wp.spatial_matrixd()
+    v_prev = wp.spatial_vectord()
     if side == 0:
         cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
                              shape, inner_shape, laid_rest)
-        u_prev = wp.spatial_matrixd()
         for j in range(m):
             a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                                slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
                                                l_out, shape, inner_shape, cur)
             store_jacobian(cur, sb + j, jac)
-            g_prev, y_prev = eliminate_row(a_jj, b_j, wp.transpose(u_prev), g_prev, y_prev,
-                                           u_j, j == 0)
-            scratch_g[sb + j] = g_prev
-            rhs[sb + j] = y_prev
-            u_prev = u_j
+            g, y, p_prev, v_prev = eliminate_row(a_jj, b_j, p_prev, v_prev, u_j, j == 0)
+            scratch_g[sb + j] = g
+            rhs[sb + j] = y
+            if j == m - 1:
+                upper[sb + j] = u_j
             cur = nxt
         a_m, b_m, u_m, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                            slaved, laid_rest, vb, sb, m, n, pin_q, l_in,
@@ -376,15 +367,13 @@ def twisted_fused_sweep(
         diag[sb + m] = a_m
         rhs[sb + m] = b_m
         upper[sb + m] = u_m
-        if m > 0:
-            upper[sb + m - 1] = u_prev
         return
     count = ns - 1 - m
     if count <= 0:
         return
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, ns - 1, n, pin_q, l_in, l_out,
                          shape, inner_shape, laid_rest)
-    a_j, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
+    a_j, b_j, _u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
                                        laid_rest, vb, sb, ns - 1, n, pin_q, l_in, l_out,
                                        shape, inner_shape, cur)
     store_jacobian(cur, sb + ns - 1, jac)
@@ -395,15 +384,15 @@ def twisted_fused_sweep(
         a_p, b_p, u_p, _nx = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
                                           slaved, laid_rest, vb, sb, j - 1, n, pin_q, l_in,
                                           l_out, shape, inner_shape, prev)
-        # back: the coupling to row j + 1, eliminated just before; fwd: to row j - 1
-        g_prev, y_prev = eliminate_row(a_j, b_j, u_j, g_prev, y_prev, wp.transpose(u_p), k == 0)
-        scratch_g[sb + j] = g_prev
-        rhs[sb + j] = y_prev
+        # fwd: the coupling to row j - 1, the next one up
+        g, y, p_prev, v_prev = eliminate_row(a_j, b_j, p_prev, v_prev, wp.transpose(u_p),
+                                             k == 0)
+        scratch_g[sb + j] = g
+        rhs[sb + j] = y
         if j - 1 > m:
             store_jacobian(prev, sb + j - 1, jac)
         a_j = a_p
         b_j = b_p
-        u_j = u_p
 
 
 @wp.kernel
