@@ -7,8 +7,8 @@
 # of a session needs the longer limit; later calls on the same warm machine reuse the cache.
 # PARTS: any of "sim env agents" (default: all); SIM_DEVICES: "wire wire+catheter" (default);
 # SIM_RUNS: solver:envs,... per sim run (default "thomas:4096,16384 blocks:1024,4096
-# pcr:1,64,1024"; blocks vs thomas was measured on the H100 in the fifth session; twisted is
-# left out: its kernel module did not compile within 190 s on the H100, sixth session).
+# pcr:1,64,1024"; blocks vs thomas was measured on the H100 in the fifth session; add
+# twisted:... to time the fused two-sided solver).
 # A run named "ref-SOLVER:envs" imports devicesim from $SIM_REF (a copy of another version's
 # packages/devicesim/src, carried; its CUDA modules precompiled into the same cache) instead:
 # an A/B of two versions of the code on the same card in the same command.

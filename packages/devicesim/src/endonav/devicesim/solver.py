@@ -76,7 +76,7 @@ class SolverConfig:
     # "blocks" (assembly and update one thread per segment, the elimination a two-sided
     # block Thomas, two threads per rod, each half the rod), "twisted" (the same two-sided
     # elimination assembling its rows in registers as it goes, no 6x6 blocks through memory;
-    # its CUDA module did not compile within 190 s on an H100: untimed) or "auto" (on a
+    # before the seventh session its CUDA module took minutes to compile) or "auto" (on a
     # CUDA device pcr up to pcr_max_envs environments, blocks up to blocks_max_envs, thomas
     # above; thomas on the CPU: choose_rod_solver). Same results to round-off (tested).
     rod_solver: str = "auto"
