@@ -451,24 +451,37 @@ def inverse66_d(m: wp.spatial_matrixd):
 
 
 @wp.func
-def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
-                  v_prev: wp.spatial_vectord, fwd: wp.spatial_matrixd, first: bool):
-    """One block Thomas step: with S = B - P' and r = D - v' (P' = K G' and v' = K y' from
-    the row eliminated before, K its coupling to this row; S = B, r = D for the ``first``
-    row), G = S^-1 F and y = S^-1 r (F = ``fwd``, the coupling to the next row). Returns
-    (G, y, P, v) with P = F^T G and v = F^T y, the next row's corrections (its coupling back
-    to this row is F^T). Forming them here rather than in the next step keeps one 6x6 block
-    fewer alive across the loop (G' and F' are not carried)."""
+def schur_inverse(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
+                  v_prev: wp.spatial_vectord, first: bool):
+    """First half of a block Thomas step: S^-1 and r for S = B - P', r = D - v' (P' = K G'
+    and v' = K y' from the row eliminated before, K its coupling to this row; S = B, r = D
+    for the ``first`` row)."""
     dmat = diag
     r = rhs
     if not first:
         dmat = diag - p_prev
         r = rhs - v_prev
-    dinv = inverse66_d(dmat)
+    return inverse66_d(dmat), r
+
+
+@wp.func
+def eliminate_with(dinv: wp.spatial_matrixd, r: wp.spatial_vectord, fwd: wp.spatial_matrixd):
+    """Second half: G = S^-1 F and y = S^-1 r (F = ``fwd``, the coupling to the next row),
+    and the next row's corrections P = F^T G, v = F^T y (its coupling back to this row is
+    F^T). Returns (G, y, P, v). Forming P and v here rather than in the next step keeps one
+    6x6 block fewer alive across the loop (G' and F' are not carried)."""
     g = dinv * fwd
     y = dinv * r
     ft = wp.transpose(fwd)
     return g, y, ft * g, ft * y
+
+
+@wp.func
+def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
+                  v_prev: wp.spatial_vectord, fwd: wp.spatial_matrixd, first: bool):
+    """One block Thomas step (schur_inverse, then eliminate_with): (G, y, P, v)."""
+    dinv, r = schur_inverse(diag, rhs, p_prev, v_prev, first)
+    return eliminate_with(dinv, r, fwd)
 
 
 @wp.func
@@ -665,18 +678,12 @@ def rod_context(layout: Layout, params: Params, insertion_frame: wp.array(dtype=
 
 
 @wp.func
-def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
-                 q: wp.array(dtype=wp.quat), u: wp.array(dtype=float),
+def row_diagonal(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
                  lam: wp.array(dtype=wp.spatial_vectord),
                  contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
-                 laid: wp.array(dtype=wp.quat), vb: int, sb: int, j: int, n: int,
-                 pin_q: wp.quat, l_in: float, l_out: float, shape: float, inner_shape: float,
+                 vb: int, sb: int, j: int, n: int, l_in: float, l_out: float,
                  cur: BlockJacobian):
-    """Row j of the rod's system from its Jacobians ``cur``: the 6x6 diagonal block, the
-    right-hand side, the block coupling it to row j + 1 (zero for the last row) and row
-    j + 1's Jacobians (``cur`` again for the last row). Shared by the Thomas kernel and the
-    one-thread-per-segment assembly (rod_parallel.py)."""
-    ns = n - 1
+    """Row j's 6x6 diagonal block and right-hand side from its Jacobians ``cur``."""
     beta = wall_hold(params, d)
     eye = wp.identity(n=3, dtype=wp.float64)
     wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
@@ -690,19 +697,59 @@ def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3
     sbm = cur.js * wt_j * wp.transpose(cur.ba)
     bbm = cur.ba * wt_j * wp.transpose(cur.ba) + cur.bb * wt_k * wp.transpose(cur.bb) \
         + wp.diag(cur.alpha_b)
-    a_jj = block66_d(ss, sbm, wp.transpose(sbm), bbm)
     lam_j = lam[sb + j]
     b_j = stack6_d(-cur.c_s - cur.alpha_s * top3_d(lam_j),
                    -cur.c_b - wp.cw_mul(cur.alpha_b, bottom3_d(lam_j)))
-    u_j = wp.spatial_matrixd()
-    nxt = cur
-    if j + 1 < ns:
-        nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out,
-                             shape, inner_shape, laid)
-        u_j = block66_d((-cur.inv_l * nxt.inv_l) * w_k, wp.mat33d(),
-                        cur.bb * wt_k * wp.transpose(nxt.js),
-                        cur.bb * wt_k * wp.transpose(nxt.ba))
-    return a_jj, b_j, u_j, nxt
+    return block66_d(ss, sbm, wp.transpose(sbm), bbm), b_j
+
+
+@wp.func
+def row_coupling(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
+                 contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                 vb: int, j: int, n: int, l_in: float, l_out: float, cur: BlockJacobian,
+                 nxt: BlockJacobian):
+    """The 6x6 block coupling row j to row j + 1 from their Jacobians ``cur`` and ``nxt``."""
+    wt_k = inverse_inertia(dev, d, u, vb, j + 1, n, slaved)
+    w_k = inverse_mass(dev, d, u, vb, j + 1, n, contact_normal, wall_hold(params, d), slaved,
+                       carried_mass_factor(dev, params, d, u[vb + j + 1], l_in, l_out))
+    return block66_d((-cur.inv_l * nxt.inv_l) * w_k, wp.mat33d(),
+                     cur.bb * wt_k * wp.transpose(nxt.js),
+                     cur.bb * wt_k * wp.transpose(nxt.ba))
+
+
+@wp.func
+def coupling_to_next(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
+                     q: wp.array(dtype=wp.quat), u: wp.array(dtype=float),
+                     contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                     laid: wp.array(dtype=wp.quat), vb: int, sb: int, j: int, n: int,
+                     pin_q: wp.quat, l_in: float, l_out: float, shape: float,
+                     inner_shape: float, cur: BlockJacobian):
+    """row_coupling of row j (Jacobians ``cur``) to row j + 1, whose Jacobians are computed
+    here; zero for the last row."""
+    if j + 1 >= n - 1:
+        return wp.spatial_matrixd()
+    nxt = block_jacobian(dev, d, params, x, q, u, vb, sb, j + 1, n, pin_q, l_in, l_out,
+                         shape, inner_shape, laid)
+    return row_coupling(dev, d, params, u, contact_normal, slaved, vb, j, n, l_in, l_out, cur,
+                        nxt)
+
+
+@wp.func
+def assemble_row(dev: Devices, d: int, params: Params, x: wp.array(dtype=wp.vec3),
+                 q: wp.array(dtype=wp.quat), u: wp.array(dtype=float),
+                 lam: wp.array(dtype=wp.spatial_vectord),
+                 contact_normal: wp.array(dtype=wp.vec3), slaved: wp.array(dtype=wp.int32),
+                 laid: wp.array(dtype=wp.quat), vb: int, sb: int, j: int, n: int,
+                 pin_q: wp.quat, l_in: float, l_out: float, shape: float, inner_shape: float,
+                 cur: BlockJacobian):
+    """Row j of the rod's system from its Jacobians ``cur``: the 6x6 diagonal block, the
+    right-hand side and the block coupling it to row j + 1 (zero for the last row). Shared
+    by the one-thread-per-segment assembly and the twisted solver (rod_parallel.py)."""
+    a_jj, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
+                             l_in, l_out, cur)
+    u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid, vb, sb, j, n,
+                           pin_q, l_in, l_out, shape, inner_shape, cur)
+    return a_jj, b_j, u_j
 
 
 @wp.func
@@ -807,19 +854,24 @@ def solve_rods(
     pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
                                                          rotation, inserted, tip_shape, e, rod)
 
-    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
-                         shape, inner_shape, laid_rest)
     p_prev = wp.spatial_matrixd()  # U_{j-1}^T G_{j-1}
     v_prev = wp.spatial_vectord()  # U_{j-1}^T y_{j-1}
     for j in range(ns):
-        a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
-                                           slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
-                                           l_out, shape, inner_shape, cur)
-        g_j, y_j, p_prev, v_prev = eliminate_row(a_jj, b_j, p_prev, v_prev, u_j, j == 0)
+        # row j's Jacobians are computed again here rather than carried from the row before,
+        # and the coupling only once S^-1 is formed: with the Schur corrections formed one
+        # step early (eliminate_with) that took this kernel's stack frame on sm_90 (spilled
+        # registers, at 255 per thread) from 1912 to 392 bytes (seventh session; the frame is
+        # read from the cubin's .nv.info, tools/precompile_cuda.py --resources)
+        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid_rest)
+        a_jj, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
+                                 l_in, l_out, cur)
+        dinv, r_j = schur_inverse(a_jj, b_j, p_prev, v_prev, j == 0)
+        u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest, vb,
+                               sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
+        g_j, y_j, p_prev, v_prev = eliminate_with(dinv, r_j, u_j)
         scratch_g[sb + j] = g_j
         scratch_y[sb + j] = y_j
-        if j + 1 < ns:
-            cur = nxt
     # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
     dl_next = scratch_y[sb + ns - 1]
     for jj in range(ns - 1):

@@ -55,11 +55,16 @@ from endonav.devicesim.rod_kernels import (
     assemble_row,
     block_jacobian,
     bottom3_d,
+    coupling_to_next,
     eliminate_row,
+    eliminate_with,
     inverse66_d,
     pair_lengths,
     rod_context,
     rod_step_scale,
+    row_coupling,
+    row_diagonal,
+    schur_inverse,
     top3_d,
     unpack_rods,
 )
@@ -146,9 +151,9 @@ def assemble_blocks(
                                                          rotation, inserted, tip_shape, e, rod)
     cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out, shape,
                          inner_shape, laid_rest)
-    a_jj, b_j, u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
-                                        laid_rest, vb, sb, j, n, pin_q, l_in, l_out, shape,
-                                        inner_shape, cur)
+    a_jj, b_j, u_j = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
+                                  laid_rest, vb, sb, j, n, pin_q, l_in, l_out, shape,
+                                  inner_shape, cur)
     rhs[tid] = b_j
     diag[tid] = a_jj
     upper[tid] = u_j
@@ -346,53 +351,49 @@ def twisted_fused_sweep(
                                                          rotation, inserted, tip_shape, e, rod)
     p_prev = wp.spatial_matrixd()
     v_prev = wp.spatial_vectord()
+    # each row's Jacobians are computed where they are needed rather than carried (and the
+    # coupling once S^-1 is formed), as in solve_rods: far fewer registers spilled
     if side == 0:
-        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, 0, n, pin_q, l_in, l_out,
-                             shape, inner_shape, laid_rest)
         for j in range(m):
-            a_jj, b_j, u_j, nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
-                                               slaved, laid_rest, vb, sb, j, n, pin_q, l_in,
-                                               l_out, shape, inner_shape, cur)
+            cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                                 shape, inner_shape, laid_rest)
             store_jacobian(cur, sb + j, jac)
-            g, y, p_prev, v_prev = eliminate_row(a_jj, b_j, p_prev, v_prev, u_j, j == 0)
+            a_j, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j,
+                                    n, l_in, l_out, cur)
+            f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev, j == 0)
+            u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest,
+                                   vb, sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
+            g, y, p_prev, v_prev = eliminate_with(f_j, r_j, u_j)
             scratch_g[sb + j] = g
             rhs[sb + j] = y
             if j == m - 1:
                 upper[sb + j] = u_j
-            cur = nxt
-        a_m, b_m, u_m, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
-                                           slaved, laid_rest, vb, sb, m, n, pin_q, l_in,
-                                           l_out, shape, inner_shape, cur)
+        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, m, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid_rest)
         store_jacobian(cur, sb + m, jac)
+        a_m, b_m, u_m = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
+                                     laid_rest, vb, sb, m, n, pin_q, l_in, l_out, shape,
+                                     inner_shape, cur)
         diag[sb + m] = a_m
         rhs[sb + m] = b_m
         upper[sb + m] = u_m
         return
-    count = ns - 1 - m
-    if count <= 0:
-        return
-    cur = block_jacobian(dev, d, params, x, q, u, vb, sb, ns - 1, n, pin_q, l_in, l_out,
-                         shape, inner_shape, laid_rest)
-    a_j, b_j, _u_j, _nxt = assemble_row(dev, d, params, x, q, u, lam, contact_normal, slaved,
-                                       laid_rest, vb, sb, ns - 1, n, pin_q, l_in, l_out,
-                                       shape, inner_shape, cur)
-    store_jacobian(cur, sb + ns - 1, jac)
-    for k in range(count):
+    for k in range(ns - 1 - m):
         j = ns - 1 - k
+        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                             shape, inner_shape, laid_rest)
+        store_jacobian(cur, sb + j, jac)
+        a_j, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
+                                l_in, l_out, cur)
+        f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev, k == 0)
+        # fwd: the coupling to row j - 1, the next one up
         prev = block_jacobian(dev, d, params, x, q, u, vb, sb, j - 1, n, pin_q, l_in, l_out,
                               shape, inner_shape, laid_rest)
-        a_p, b_p, u_p, _nx = assemble_row(dev, d, params, x, q, u, lam, contact_normal,
-                                          slaved, laid_rest, vb, sb, j - 1, n, pin_q, l_in,
-                                          l_out, shape, inner_shape, prev)
-        # fwd: the coupling to row j - 1, the next one up
-        g, y, p_prev, v_prev = eliminate_row(a_j, b_j, p_prev, v_prev, wp.transpose(u_p),
-                                             k == 0)
+        fwd = wp.transpose(row_coupling(dev, d, params, u, contact_normal, slaved, vb, j - 1, n,
+                                        l_in, l_out, prev, cur))
+        g, y, p_prev, v_prev = eliminate_with(f_j, r_j, fwd)
         scratch_g[sb + j] = g
         rhs[sb + j] = y
-        if j - 1 > m:
-            store_jacobian(prev, sb + j - 1, jac)
-        a_j = a_p
-        b_j = b_p
 
 
 @wp.kernel
