@@ -39,3 +39,25 @@ def test_markdown_and_latex_tables_bold_the_best_method_per_task():
     assert "| A1 | 12.0 ± 2.0 | **8.0 ± 0.0** |" in md  # SAC's one success was faster
     tex = latex_table(header, rows, bold, "PT")
     assert r"A1 & 12.0 $\pm$ 2.0 & \textbf{8.0 $\pm$ 0.0} \\" in tex
+
+
+def test_source_digest_names_the_code_not_the_checkout(tmp_path):
+    """provenance.source_digest: the same files give the same digest wherever they lie; one
+    changed byte or a renamed file gives another; code_version carries it."""
+    from endonav.pef.provenance import code_version, source_digest
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for root in (a, b):
+        (root / "pkg").mkdir(parents=True)
+        (root / "pkg" / "m.py").write_text("x = 1\n")
+        (root / "notes.txt").write_text("not python: ignored\n")
+    assert source_digest([a]) == source_digest([b])
+    assert len(source_digest([a])) == 12
+    (b / "notes.txt").write_text("changed, still ignored\n")
+    assert source_digest([a]) == source_digest([b])
+    (b / "pkg" / "m.py").write_text("x = 2\n")
+    assert source_digest([a]) != source_digest([b])
+    (b / "pkg" / "m.py").write_text("x = 1\n")
+    (b / "pkg" / "m.py").rename(b / "pkg" / "n.py")
+    assert source_digest([a]) != source_digest([b])
+    assert "(sources " in code_version()
