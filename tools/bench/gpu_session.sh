@@ -11,7 +11,8 @@
 # twisted:... to time the fused two-sided solver).
 # A run named "ref-SOLVER:envs" imports devicesim from $SIM_REF (a copy of another version's
 # packages/devicesim/src, carried; its CUDA modules precompiled into the same cache) instead:
-# an A/B of two versions of the code on the same card in the same command.
+# an A/B of two versions of the code on the same card in the same command. "SOLVER+K=V+...:envs"
+# passes SolverConfig overrides (e.g. "thomas+rod_block_dim=256:16384").
 # One 600 s command holds about three sim runs, so on one warm machine make three calls:
 #   PARTS=sim SIM_DEVICES=wire;  PARTS=sim SIM_DEVICES=wire+catheter;  PARTS="env agents"
 set -u
@@ -33,12 +34,14 @@ part() {  # limit name command...
   grep -v '^Module\|^Warp\|^   ' "$O/$name.log" | tail -n "${TAIL:-14}"
 }
 L_SIM=${L_SIM:-130} L_ENV=${L_ENV:-150} L_AG=${L_AG:-130}
-sim() {  # devices solver envs...
+sim() {  # devices solver[+KEY=VALUE...] envs...
   local d=$1 r=$2 pp=$PYTHONPATH; shift 2
   if [[ $r == ref-* ]]; then pp=${SIM_REF:?SIM_REF: no reference devicesim src}:$pp; fi
-  TAIL=7 PYTHONPATH=$pp part "$L_SIM" "sim_${d/+/_}_$r" python3 tools/bench/sim_throughput.py \
-    --device cuda:0 --devices "$d" --rod-solver "${r#ref-}" --envs "$@" --steps 20 --kernels \
-    --out "$O/sim_${d/+/_}_$r.json"
+  local solver=${r%%+*} over=() name="sim_${d/+/_}_${r//[+=]/_}"
+  [[ $r == *+* ]] && IFS=+ read -r -a over <<< "${r#*+}"
+  TAIL=7 PYTHONPATH=$pp part "$L_SIM" "$name" python3 tools/bench/sim_throughput.py \
+    --device cuda:0 --devices "$d" --rod-solver "${solver#ref-}" --envs "$@" --steps 20 \
+    --kernels --solver "${over[@]}" --out "$O/$name.json"
 }
 if [[ " $PARTS " == *" sim "* ]]; then
   for D in ${SIM_DEVICES:-wire wire+catheter}; do

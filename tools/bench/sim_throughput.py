@@ -19,6 +19,7 @@ environment is frozen and costs less, so a high fraction flatters the number), a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import subprocess
@@ -40,7 +41,7 @@ _PATIENTS: dict = {}
 
 
 def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed=0,
-          rod_solver="auto", length_passes=None):
+          rod_solver="auto", length_passes=None, overrides=()):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -87,8 +88,8 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
         getattr(state, name).assign(tiled[:n_envs].reshape(n_envs * per, *a.shape[1:]))
     relax_envs(model, state)
     extra = {} if length_passes is None else {"length_passes": length_passes}
-    solver = SolverCosseratDirect(model, SolverConfig(
-        rod_solver=rod_solver, **extra,
+    solver = SolverCosseratDirect(model, dataclasses.replace(
+        SolverConfig.from_overrides(overrides), rod_solver=rod_solver, **extra,
         **{k: v for k, v in (("substeps", substeps), ("iterations", iterations)) if v}))
     control = model.control()
     control.translation_speed.assign(rng.uniform(-40.0, 40.0, n_envs * nd).astype(np.float32))
@@ -98,14 +99,14 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
 
 
 def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64,
-        rod_solver="auto", length_passes=None, redraw=0):
+        rod_solver="auto", length_passes=None, redraw=0, overrides=()):
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.synchronize_device(dev)
         free0 = wp.get_mempool_used_mem_current(dev) if wp.is_mempool_enabled(dev) else 0
     model, solver, state, control = build(n_envs, device, devices, patients, substeps,
                                           iterations, pool, rod_solver=rod_solver,
-                                          length_passes=length_passes)
+                                          length_passes=length_passes, overrides=overrides)
     # --redraw K: a new random action every K steps (like the soak), drawn before the timing
     # and copied device-to-device inside it; 0 keeps the first action for the whole run
     draws = []
@@ -172,6 +173,8 @@ def main(argv=None):
     ap.add_argument("--rod-solver", default="auto",
                     choices=["auto", "thomas", "pcr", "blocks", "twisted"],
                     help="SolverConfig.rod_solver (auto: solver.choose_rod_solver)")
+    ap.add_argument("--solver", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="more SolverConfig overrides (e.g. rod_block_dim=256 thomas_apply=inline)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -180,7 +183,7 @@ def main(argv=None):
     for n in args.envs:
         row = run(n, args.device, args.devices, list(range(args.patients)), args.steps,
                   args.substeps, args.iterations, args.kernels and n == max(args.envs),
-                  args.pool, args.rod_solver, args.length_passes, args.redraw)
+                  args.pool, args.rod_solver, args.length_passes, args.redraw, args.solver)
         rows.append(row)
         print(f"{n:6d} envs  {row['rod_solver']:6s} {row['control_steps_per_s']:12.1f} "
               f"control steps/s  {1e3 * row['seconds'] / row['steps']:8.2f} ms/step  "
@@ -193,7 +196,8 @@ def main(argv=None):
     result = {"device": args.device, "card": card_name(), "devices": args.devices,
               "substeps": args.substeps or cfg.substeps,
               "iterations": args.iterations or cfg.iterations,
-              "warp": wp.config.version, "date": time.strftime("%Y-%m-%d"), "rows": rows}
+              "warp": wp.config.version, "date": time.strftime("%Y-%m-%d"),
+              "solver_overrides": list(args.solver), "rows": rows}
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=1)

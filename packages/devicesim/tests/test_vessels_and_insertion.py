@@ -415,6 +415,46 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
         SolverConfig(rod_solver="cholesky")
 
 
+@pytest.mark.parametrize("case", ["defaults", "damped"])
+def test_thomas_applies_the_same_update_inline_and_one_thread_per_segment(case):
+    """SolverConfig.thomas_apply: "parallel" (the rows' Jacobian pieces stored during the
+    elimination, the update applied by rod_parallel.apply_updates after step_scales, as on a
+    GPU) moves the wire + catheter round the bend tube exactly as "inline" (the rod's thread
+    recomputing the Jacobians): positions, quaternions and multipliers bit for bit after 4
+    control steps, with and without a binding damped step."""
+    kw = {"defaults": {}, "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
+    out = []
+    for mode in ("inline", "parallel"):
+        model, state, control, solver = pair_in_bend(
+            SolverConfig(rod_solver="thomas", thomas_apply=mode, **kw))
+        assert solver._split_apply == (mode == "parallel")
+        for _ in range(4):
+            solver.step(state, state, control)
+        out.append((state.positions.numpy(), state.orientations.numpy(), solver._lam.numpy()))
+    for a, b in zip(*out, strict=True):
+        assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="thomas_apply"):
+        SolverConfig(thomas_apply="sometimes")
+
+
+def test_per_rod_kernels_spread_their_blocks_over_every_multiprocessor():
+    """rod_block_dim (SolverConfig.rod_block_dim = 0): the largest power of two from 32 to 256
+    that still gives each of the GPU's SMs a block, so that the per-rod serial chains run on
+    all of them (an H100 has 132: 16,384 rods in blocks of 64, 4096 of 32); a set value is
+    kept, a bad one refused."""
+    from endonav.devicesim.solver import rod_block_dim
+
+    auto = SolverConfig()
+    assert rod_block_dim(auto, 16384, 132) == 64  # 256 blocks; 128 threads would give 128
+    assert rod_block_dim(auto, 32768, 132) == 128
+    assert rod_block_dim(auto, 4096, 132) == 32  # fewer rods than 32 per SM: the floor
+    assert rod_block_dim(auto, 1_000_000, 132) == 256
+    assert rod_block_dim(SolverConfig(rod_block_dim=128), 16384, 132) == 128
+    for bad in (16, 2048):
+        with pytest.raises(ValueError, match="rod_block_dim"):
+            SolverConfig(rod_block_dim=bad)
+
+
 @pytest.mark.parametrize("mode", ["thomas", "pcr"])
 def test_the_damped_step_caps_the_inner_wire_move_of_one_solve(mode):
     """SolverConfig.max_step: the coaxial wire's free 21 mm bent 1 mm out of shape at the tip

@@ -452,16 +452,13 @@ def inverse66_d(m: wp.spatial_matrixd):
 
 @wp.func
 def schur_inverse(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
-                  v_prev: wp.spatial_vectord, first: bool):
+                  v_prev: wp.spatial_vectord):
     """First half of a block Thomas step: S^-1 and r for S = B - P', r = D - v' (P' = K G'
-    and v' = K y' from the row eliminated before, K its coupling to this row; S = B, r = D
-    for the ``first`` row)."""
-    dmat = diag
-    r = rhs
-    if not first:
-        dmat = diag - p_prev
-        r = rhs - v_prev
-    return inverse66_d(dmat), r
+    and v' = K y' from the row eliminated before, K its coupling to this row; zeros before
+    the first row, which leave B and D exactly as they are). No branch for the first row: on
+    sm_90 it kept both versions of S alive and doubled solve_rods' spill frame (392 -> 184
+    bytes without it)."""
+    return inverse66_d(diag - p_prev), rhs - v_prev
 
 
 @wp.func
@@ -478,9 +475,9 @@ def eliminate_with(dinv: wp.spatial_matrixd, r: wp.spatial_vectord, fwd: wp.spat
 
 @wp.func
 def eliminate_row(diag: wp.spatial_matrixd, rhs: wp.spatial_vectord, p_prev: wp.spatial_matrixd,
-                  v_prev: wp.spatial_vectord, fwd: wp.spatial_matrixd, first: bool):
+                  v_prev: wp.spatial_vectord, fwd: wp.spatial_matrixd):
     """One block Thomas step (schur_inverse, then eliminate_with): (G, y, P, v)."""
-    dinv, r = schur_inverse(diag, rhs, p_prev, v_prev, first)
+    dinv, r = schur_inverse(diag, rhs, p_prev, v_prev)
     return eliminate_with(dinv, r, fwd)
 
 
@@ -533,6 +530,26 @@ class BlockJacobian:
     inv_l: wp.float64
     alpha_s: wp.float64  # compliance / dt^2
     alpha_b: wp.vec3d
+
+
+@wp.struct
+class RowJacobians:
+    """Per block row, the Jacobian pieces the update needs (written where the row is
+    assembled, read by apply_updates)."""
+
+    js: wp.array(dtype=wp.mat33d)
+    ba: wp.array(dtype=wp.mat33d)
+    bb: wp.array(dtype=wp.mat33d)
+    inv_l: wp.array(dtype=wp.float64)
+
+
+@wp.func
+def store_jacobian(cur: BlockJacobian, k: int, jac: RowJacobians):
+    """Row k's Jacobian pieces for apply_updates."""
+    jac.js[k] = cur.js
+    jac.ba[k] = cur.ba
+    jac.bb[k] = cur.bb
+    jac.inv_l[k] = cur.inv_l
 
 
 @wp.func
@@ -832,12 +849,17 @@ def solve_rods(
     scratch_g: wp.array(dtype=wp.spatial_matrixd),
     scratch_y: wp.array(dtype=wp.spatial_vectord),
     phase: int,
+    jac: RowJacobians,
+    split_apply: int,
 ):
     """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
     (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda.
     ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner device and
     2 only the inner one, so that the wire's free part is solved after the catheter that
-    carries the rest of it has moved."""
+    carries the rest of it has moved. With ``split_apply`` the rows' Jacobian pieces go to
+    ``jac`` and the kernel ends with dlambda in ``scratch_y``: the update is then applied one
+    thread per segment (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply),
+    taking the apply loop off the rod's serial chain. Same numbers either way."""
     rod = wp.tid()
     e = rod / layout.n_devices
     d = rod - e * layout.n_devices
@@ -860,18 +882,21 @@ def solve_rods(
         # row j's Jacobians are computed again here rather than carried from the row before,
         # and the coupling only once S^-1 is formed: with the Schur corrections formed one
         # step early (eliminate_with) that took this kernel's stack frame on sm_90 (spilled
-        # registers, at 255 per thread) from 1912 to 392 bytes (seventh session; the frame is
-        # read from the cubin's .nv.info, tools/precompile_cuda.py --resources)
+        # registers, at 255 per thread) from 1912 to 392 bytes, and dropping the first-row
+        # branch (schur_inverse) to 184 (seventh session; the frame is read from the cubin's
+        # .nv.info, tools/precompile_cuda.py --resources)
         cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
                              shape, inner_shape, laid_rest)
         a_jj, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
                                  l_in, l_out, cur)
-        dinv, r_j = schur_inverse(a_jj, b_j, p_prev, v_prev, j == 0)
+        dinv, r_j = schur_inverse(a_jj, b_j, p_prev, v_prev)
         u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest, vb,
                                sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
         g_j, y_j, p_prev, v_prev = eliminate_with(dinv, r_j, u_j)
         scratch_g[sb + j] = g_j
         scratch_y[sb + j] = y_j
+        if split_apply != 0:
+            store_jacobian(cur, sb + j, jac)
     # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
     dl_next = scratch_y[sb + ns - 1]
     for jj in range(ns - 1):
@@ -879,6 +904,8 @@ def solve_rods(
         dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
         scratch_y[sb + j] = dl
         dl_next = dl
+    if split_apply != 0:
+        return
     scale = rod_step_scale(dev, d, params, u, contact_normal, slaved, vb, sb, n, l_in, l_out,
                            scratch_y)
     # apply the update; Jacobians of block j are taken before q_j moves

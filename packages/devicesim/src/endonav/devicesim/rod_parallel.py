@@ -46,11 +46,11 @@ import warp as wp
 from endonav.devicesim.rod_kernels import (
     D0,
     D1,
-    BlockJacobian,
     Devices,
     Layout,
     Params,
     RodArrays,
+    RowJacobians,
     apply_row,
     assemble_row,
     block_jacobian,
@@ -65,6 +65,7 @@ from endonav.devicesim.rod_kernels import (
     row_coupling,
     row_diagonal,
     schur_inverse,
+    store_jacobian,
     top3_d,
     unpack_rods,
 )
@@ -72,26 +73,6 @@ from endonav.devicesim.rod_kernels import (
 # no Warp autodiff in endonav: without the adjoint code the modules compile in about half
 # the time (CUDA and CPU)
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.struct
-class RowJacobians:
-    """Per block row, the Jacobian pieces the update needs (written where the row is
-    assembled, read by apply_updates)."""
-
-    js: wp.array(dtype=wp.mat33d)
-    ba: wp.array(dtype=wp.mat33d)
-    bb: wp.array(dtype=wp.mat33d)
-    inv_l: wp.array(dtype=wp.float64)
-
-
-@wp.func
-def store_jacobian(cur: BlockJacobian, k: int, jac: RowJacobians):
-    """Row k's Jacobian pieces for apply_updates."""
-    jac.js[k] = cur.js
-    jac.ba[k] = cur.ba
-    jac.bb[k] = cur.bb
-    jac.inv_l[k] = cur.inv_l
 
 
 @wp.func
@@ -311,8 +292,7 @@ def twisted_sweep(
         if side == 1:  # (A_j = C_{j-1}^T = upper[j-1]^T)
             j = ns - 1 - k
             fwd = wp.transpose(upper[sb + j - 1])
-        g, y, p_prev, v_prev = eliminate_row(diag[sb + j], rhs[sb + j], p_prev, v_prev, fwd,
-                                             k == 0)
+        g, y, p_prev, v_prev = eliminate_row(diag[sb + j], rhs[sb + j], p_prev, v_prev, fwd)
         scratch_g[sb + j] = g
         rhs[sb + j] = y
 
@@ -360,7 +340,7 @@ def twisted_fused_sweep(
             store_jacobian(cur, sb + j, jac)
             a_j, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j,
                                     n, l_in, l_out, cur)
-            f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev, j == 0)
+            f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev)
             u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest,
                                    vb, sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
             g, y, p_prev, v_prev = eliminate_with(f_j, r_j, u_j)
@@ -385,7 +365,7 @@ def twisted_fused_sweep(
         store_jacobian(cur, sb + j, jac)
         a_j, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
                                 l_in, l_out, cur)
-        f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev, k == 0)
+        f_j, r_j = schur_inverse(a_j, b_j, p_prev, v_prev)
         # fwd: the coupling to row j - 1, the next one up
         prev = block_jacobian(dev, d, params, x, q, u, vb, sb, j - 1, n, pin_q, l_in, l_out,
                               shape, inner_shape, laid_rest)

@@ -98,13 +98,30 @@ class SolverConfig:
     # are not damped: on every rod it kept the quasi-static beam tests' solves from undoing
     # their large predictions (the beam tore). 0: off
     max_step: float = 0.5
+    # how the Thomas solver applies its update: "inline" (the rod's thread walks the rod once
+    # more, recomputing each row's Jacobians: best on the CPU), "parallel" (the rows'
+    # Jacobian pieces are stored during the elimination and the update is applied one thread
+    # per segment, as the twisted solvers do: the rod's serial chain loses its third pass) or
+    # "auto" (parallel on a CUDA device, inline on the CPU). Same numbers either way (tested)
+    thomas_apply: str = "auto"
+    # threads per block of the kernels that run one (or two) threads per rod: solve_rods,
+    # the twisted sweeps, advance_and_resample, restore_lengths, step_scales. 0: the largest
+    # power of two from 32 to 256 that still gives every multiprocessor of the GPU a block
+    # (Warp's default of 256 put 16,384 rods on 64 of an H100's 132 SMs, 4096 on 16)
+    rod_block_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
             raise ValueError(f"SolverConfig: rod_solver = {self.rod_solver!r} must be 'auto', "
                              "'thomas', 'pcr', 'blocks' or 'twisted'")
+        if self.thomas_apply not in ("auto", "inline", "parallel"):
+            raise ValueError(f"SolverConfig: thomas_apply = {self.thomas_apply!r} must be 'auto', "
+                             "'inline' or 'parallel'")
         if int(self.length_passes) < 0:
             raise ValueError("SolverConfig: length_passes must be >= 0")
+        if not (self.rod_block_dim == 0 or 32 <= self.rod_block_dim <= 1024):
+            raise ValueError(f"SolverConfig: rod_block_dim = {self.rod_block_dim} must be 0 "
+                             "(auto) or 32..1024")
         for key in ("pcr_max_envs", "blocks_max_envs"):
             if int(getattr(self, key)) < 0:
                 raise ValueError(f"SolverConfig: {key} must be >= 0")
@@ -161,6 +178,18 @@ def choose_rod_solver(config: SolverConfig, n_envs: int, cuda: bool) -> str:
     return "thomas"
 
 
+def rod_block_dim(config: SolverConfig, n_threads: int, sm_count: int) -> int:
+    """Threads per block for a per-rod kernel of ``n_threads`` threads on a GPU of
+    ``sm_count`` multiprocessors (SolverConfig.rod_block_dim; 0 picks it): a rod's solve is
+    one long serial chain, so the blocks should spread over every SM rather than fill a few."""
+    if config.rod_block_dim:
+        return int(config.rod_block_dim)
+    block = 256
+    while block > 32 and n_threads < block * max(sm_count, 1):
+        block //= 2
+    return block
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
@@ -191,6 +220,23 @@ class SolverCosseratDirect:
         self.rod_solver = cfg.rod_solver
         if self.rod_solver == "auto":
             self.rod_solver = choose_rod_solver(cfg, m.n_envs, wp.get_device(m.device).is_cuda)
+        cuda = wp.get_device(m.device).is_cuda
+        sms = wp.get_device(m.device).sm_count if cuda else 1
+        self._rod_block = rod_block_dim(cfg, m.n_envs * m.n_devices, sms)
+        self._rod2_block = rod_block_dim(cfg, 2 * m.n_envs * m.n_devices, sms)
+        self._split_apply = self.rod_solver == "thomas" and (
+            cfg.thomas_apply == "parallel" or (cfg.thomas_apply == "auto" and cuda))
+        with wp.ScopedDevice(m.device):
+            # per row: the Jacobian pieces the one-thread-per-segment update reads (a dummy of
+            # one row where nothing reads them); per rod: the damped-step factor
+            # (rp.step_scales, SolverConfig.max_step)
+            rows = ns if (self._split_apply or self.rod_solver != "thomas") else 1
+            self._jac = rk.RowJacobians()
+            self._jac.js = wp.zeros(rows, dtype=wp.mat33d)
+            self._jac.ba = wp.zeros(rows, dtype=wp.mat33d)
+            self._jac.bb = wp.zeros(rows, dtype=wp.mat33d)
+            self._jac.inv_l = wp.zeros(rows, dtype=wp.float64)
+            self._scale = wp.ones(m.n_envs * m.n_devices, dtype=wp.float64)
         if self.rod_solver in ("pcr", "blocks", "twisted"):
             self._pcr_levels = max(1, math.ceil(math.log2(
                 max(dv.n_vertices - 1 for dv in m.devices))))
@@ -202,13 +248,6 @@ class SolverCosseratDirect:
                         else (lambda k, t: k == 0 and t in (1, 2, 3)))
                 self._pcr = [tuple(wp.zeros(ns if used(k, t) else 1, dtype=kind)
                                    for t, kind in enumerate(kinds)) for k in range(2)]
-                self._jac = rp.RowJacobians()
-                self._jac.js = wp.zeros(ns, dtype=wp.mat33d)
-                self._jac.ba = wp.zeros(ns, dtype=wp.mat33d)
-                self._jac.bb = wp.zeros(ns, dtype=wp.mat33d)
-                self._jac.inv_l = wp.zeros(ns, dtype=wp.float64)
-                # per rod: the damped-step factor (rp.step_scales, SolverConfig.max_step)
-                self._scale = wp.ones(m.n_envs * m.n_devices, dtype=wp.float64)
         self._params_dt = None
         self._params = None
         self._recorded = None  # CPU: (state, control, dt, a substep's launches, the step end's)
@@ -282,7 +321,7 @@ class SolverCosseratDirect:
         n_rods = m.n_envs * m.n_devices
         n_vert = m.n_envs * m.vertices_per_env
         dev = m.device
-        launch(rk.advance_and_resample, n_rods, device=dev, inputs=[
+        launch(rk.advance_and_resample, n_rods, device=dev, block_dim=self._rod_block, inputs=[
             m.layout, m.dev, p, m.env_insertion_point, m.env_insertion_frame,
             control.translation_speed, control.rotation_speed, s.fault,
             s.inserted_length, s.rotation, s.positions, s.velocities, s.orientations,
@@ -308,7 +347,7 @@ class SolverCosseratDirect:
                 self._contain(s, launch)
             self._carry_inner(s, launch)
         if walled and self.config.length_passes > 0:
-            launch(ck.restore_lengths, n_rods, device=dev, inputs=[
+            launch(ck.restore_lengths, n_rods, device=dev, block_dim=self._rod_block, inputs=[
                 m.layout, m.dev, s.fault, s.material_coords, self._slaved, self._vertex_plane,
                 self._contact_normal, s.positions, int(self.config.length_passes),
                 self._moved])
@@ -341,18 +380,22 @@ class SolverCosseratDirect:
         m = self.model
         dev = m.device
         rods = self._rod_arrays(s)
-        if self.rod_solver == "thomas":
-            launch(rk.solve_rods, m.n_envs * m.n_devices, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase])
-            return
         n_seg = m.n_envs * m.segments_per_env
+        if self.rod_solver == "thomas":
+            launch(rk.solve_rods, m.n_envs * m.n_devices, device=dev,
+                   block_dim=self._rod_block, inputs=[
+                       m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase, self._jac,
+                       int(self._split_apply)])
+            if self._split_apply:
+                self._apply_rows(s, p, phase, rods, launch)
+            return
         sets, jac = self._pcr, self._jac
         a0, b0, c0, d0, binv0 = sets[0]
         pcr = self.rod_solver == "pcr"
         rods2 = 2 * m.n_envs * m.n_devices
         if self.rod_solver == "twisted":
-            launch(rp.twisted_fused_sweep, rods2, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, jac])
+            launch(rp.twisted_fused_sweep, rods2, device=dev, block_dim=self._rod2_block,
+                   inputs=[m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, jac])
         else:
             launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, binv0, jac, int(pcr)])
@@ -365,17 +408,24 @@ class SolverCosseratDirect:
             launch(rp.pcr_finish, n_seg, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y])
         elif self.rod_solver == "blocks":
-            launch(rp.twisted_sweep, rods2, device=dev, inputs=[
+            launch(rp.twisted_sweep, rods2, device=dev, block_dim=self._rod2_block, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g])
         if not pcr:
-            launch(rp.twisted_back, rods2, device=dev, inputs=[
+            launch(rp.twisted_back, rods2, device=dev, block_dim=self._rod2_block, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y])
+        self._apply_rows(s, p, phase, rods, launch)
+
+    def _apply_rows(self, s: State, p, phase: int, rods: rk.RodArrays, launch) -> None:
+        """The update from the solved dlambda (``self._y``) and the stored Jacobian pieces, one
+        thread per segment, after each rod's damped-step factor (SolverConfig.max_step)."""
+        m = self.model
         if self.config.max_step > 0:
-            launch(rp.step_scales, m.n_envs * m.n_devices, device=dev, inputs=[
-                m.layout, m.dev, p, s.fault, rods, phase, self._y, self._scale])
-        launch(rp.apply_updates, n_seg, device=dev, inputs=[
+            launch(rp.step_scales, m.n_envs * m.n_devices, device=m.device,
+                   block_dim=self._rod_block,
+                   inputs=[m.layout, m.dev, p, s.fault, rods, phase, self._y, self._scale])
+        launch(rp.apply_updates, m.n_envs * m.segments_per_env, device=m.device, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
-            s.orientations, self._contact_normal, self._slaved, phase, self._y, jac,
+            s.orientations, self._contact_normal, self._slaved, phase, self._y, self._jac,
             self._lam, self._scale])
 
     def _rod_arrays(self, s: State) -> rk.RodArrays:
