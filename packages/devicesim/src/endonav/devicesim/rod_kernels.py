@@ -839,92 +839,101 @@ def rod_step_scale(dev: Devices, d: int, params: Params, u: wp.array(dtype=float
     return D1
 
 
-@wp.kernel
-def solve_rods(
-    layout: Layout,
-    dev: Devices,
-    params: Params,
-    fault: wp.array(dtype=wp.int32),
-    rods: RodArrays,
-    scratch_g: wp.array(dtype=wp.spatial_matrixd),
-    scratch_y: wp.array(dtype=wp.spatial_vectord),
-    phase: int,
-    jac: RowJacobians,
-    split_apply: int,
-):
-    """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
-    (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda.
-    ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner device and
-    2 only the inner one, so that the wire's free part is solved after the catheter that
-    carries the rest of it has moved. With ``split_apply`` the rows' Jacobian pieces go to
-    ``jac`` and the kernel ends with dlambda in ``scratch_y``: the update is then applied one
-    thread per segment (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply),
-    taking the apply loop off the rod's serial chain. Same numbers either way."""
-    rod = wp.tid()
-    e = rod / layout.n_devices
-    d = rod - e * layout.n_devices
-    if fault[e] != 0:
-        return
-    if (phase == 1 and d == params.coax_inner) or (phase == 2 and d != params.coax_inner):
-        return
-    insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
-        laid_rest = unpack_rods(rods)
-    n = dev.n_vertices[d]
-    ns = n - 1
-    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
-    sb = e * layout.segments_per_env + dev.segment_offset[d]
-    pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
-                                                         rotation, inserted, tip_shape, e, rod)
+def _solve_rods_kernel(split: bool):
+    """``solve_rods`` (split False) or ``solve_rods_split`` (True) as its own kernel: a flag
+    known at compile time leaves the other path's registers out (sm_90 stack frame 192 bytes
+    for the split kernel against 280 with a runtime flag)."""
 
-    p_prev = wp.spatial_matrixd()  # U_{j-1}^T G_{j-1}
-    v_prev = wp.spatial_vectord()  # U_{j-1}^T y_{j-1}
-    for j in range(ns):
-        # row j's Jacobians are computed again here rather than carried from the row before,
-        # and the coupling only once S^-1 is formed: with the Schur corrections formed one
-        # step early (eliminate_with) that took this kernel's stack frame on sm_90 (spilled
-        # registers, at 255 per thread) from 1912 to 392 bytes, and dropping the first-row
-        # branch (schur_inverse) to 184 (seventh session; the frame is read from the cubin's
-        # .nv.info, tools/precompile_cuda.py --resources)
-        cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
-                             shape, inner_shape, laid_rest)
-        a_jj, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
-                                 l_in, l_out, cur)
-        dinv, r_j = schur_inverse(a_jj, b_j, p_prev, v_prev)
-        u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest, vb,
-                               sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
-        g_j, y_j, p_prev, v_prev = eliminate_with(dinv, r_j, u_j)
-        scratch_g[sb + j] = g_j
-        scratch_y[sb + j] = y_j
-        if split_apply != 0:
-            store_jacobian(cur, sb + j, jac)
-    # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
-    dl_next = scratch_y[sb + ns - 1]
-    for jj in range(ns - 1):
-        j = ns - 2 - jj
-        dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
-        scratch_y[sb + j] = dl
-        dl_next = dl
-    if split_apply != 0:
-        return
-    scale = rod_step_scale(dev, d, params, u, contact_normal, slaved, vb, sb, n, l_in, l_out,
-                           scratch_y)
-    # apply the update; Jacobians of block j are taken before q_j moves
-    bb_prev = wp.mat33d()
-    dlb_prev = wp.vec3d()
-    dls_prev = wp.vec3d()
-    inv_l_prev = D0
-    for j in range(ns):
-        bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
-                            shape, inner_shape, laid_rest)
-        dl = scale * scratch_y[sb + j]
-        lam[sb + j] = lam[sb + j] + dl
-        apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
-                  bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev)
-        bb_prev = bj.bb
-        dlb_prev = bottom3_d(dl)
-        dls_prev = top3_d(dl)
-        inv_l_prev = bj.inv_l
-    # the proximal vertex is pinned (inverse mass 0): nothing to apply there
+    def solve_rods(
+        layout: Layout,
+        dev: Devices,
+        params: Params,
+        fault: wp.array(dtype=wp.int32),
+        rods: RodArrays,
+        scratch_g: wp.array(dtype=wp.spatial_matrixd),
+        scratch_y: wp.array(dtype=wp.spatial_vectord),
+        phase: int,
+        jac: RowJacobians,
+    ):
+        """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
+        (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda.
+        ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner device and
+        2 only the inner one, so that the wire's free part is solved after the catheter that
+        carries the rest of it has moved. With ``split`` the rows' Jacobian pieces go to
+        ``jac`` and the kernel ends with dlambda in ``scratch_y``: the update is then applied one
+        thread per segment (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply),
+        taking the apply loop off the rod's serial chain. Same numbers either way."""
+        rod = wp.tid()
+        e = rod / layout.n_devices
+        d = rod - e * layout.n_devices
+        if fault[e] != 0:
+            return
+        if (phase == 1 and d == params.coax_inner) or (phase == 2 and d != params.coax_inner):
+            return
+        insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
+            laid_rest = unpack_rods(rods)
+        n = dev.n_vertices[d]
+        ns = n - 1
+        vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+        sb = e * layout.segments_per_env + dev.segment_offset[d]
+        pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
+                                                             rotation, inserted, tip_shape, e, rod)
+
+        p_prev = wp.spatial_matrixd()  # U_{j-1}^T G_{j-1}
+        v_prev = wp.spatial_vectord()  # U_{j-1}^T y_{j-1}
+        for j in range(ns):
+            # row j's Jacobians are computed again here rather than carried from the row before,
+            # and the coupling only once S^-1 is formed: with the Schur corrections formed one
+            # step early (eliminate_with) that took this kernel's stack frame on sm_90 (spilled
+            # registers, at 255 per thread) from 1912 to 392 bytes, and dropping the first-row
+            # branch (schur_inverse) to 184 (seventh session; the frame is read from the cubin's
+            # .nv.info, tools/precompile_cuda.py --resources)
+            cur = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                                 shape, inner_shape, laid_rest)
+            a_jj, b_j = row_diagonal(dev, d, params, u, lam, contact_normal, slaved, vb, sb, j, n,
+                                     l_in, l_out, cur)
+            dinv, r_j = schur_inverse(a_jj, b_j, p_prev, v_prev)
+            u_j = coupling_to_next(dev, d, params, x, q, u, contact_normal, slaved, laid_rest, vb,
+                                   sb, j, n, pin_q, l_in, l_out, shape, inner_shape, cur)
+            g_j, y_j, p_prev, v_prev = eliminate_with(dinv, r_j, u_j)
+            scratch_g[sb + j] = g_j
+            scratch_y[sb + j] = y_j
+            if wp.static(split):
+                store_jacobian(cur, sb + j, jac)
+        # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
+        dl_next = scratch_y[sb + ns - 1]
+        for jj in range(ns - 1):
+            j = ns - 2 - jj
+            dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
+            scratch_y[sb + j] = dl
+            dl_next = dl
+        if wp.static(split):
+            return
+        scale = rod_step_scale(dev, d, params, u, contact_normal, slaved, vb, sb, n, l_in, l_out,
+                               scratch_y)
+        # apply the update; Jacobians of block j are taken before q_j moves
+        bb_prev = wp.mat33d()
+        dlb_prev = wp.vec3d()
+        dls_prev = wp.vec3d()
+        inv_l_prev = D0
+        for j in range(ns):
+            bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
+                                shape, inner_shape, laid_rest)
+            dl = scale * scratch_y[sb + j]
+            lam[sb + j] = lam[sb + j] + dl
+            apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
+                      bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev)
+            bb_prev = bj.bb
+            dlb_prev = bottom3_d(dl)
+            dls_prev = top3_d(dl)
+            inv_l_prev = bj.inv_l
+        # the proximal vertex is pinned (inverse mass 0): nothing to apply there
+
+    return wp.kernel(solve_rods, name="solve_rods_split" if split else "solve_rods")
+
+
+solve_rods = _solve_rods_kernel(False)
+solve_rods_split = _solve_rods_kernel(True)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -382,10 +382,10 @@ class SolverCosseratDirect:
         rods = self._rod_arrays(s)
         n_seg = m.n_envs * m.segments_per_env
         if self.rod_solver == "thomas":
-            launch(rk.solve_rods, m.n_envs * m.n_devices, device=dev,
-                   block_dim=self._rod_block, inputs=[
-                       m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase, self._jac,
-                       int(self._split_apply)])
+            kernel = rk.solve_rods_split if self._split_apply else rk.solve_rods
+            launch(kernel, m.n_envs * m.n_devices, device=dev, block_dim=self._rod_block,
+                   inputs=[m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase,
+                           self._jac])
             if self._split_apply:
                 self._apply_rows(s, p, phase, rods, launch)
             return
