@@ -15,8 +15,7 @@ import warp as wp
 
 from endonav.devicesim.rod_kernels import Devices, Layout, device_of, vertex_mass, vertex_owner
 
-# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
-# the time (CUDA and CPU)
+# no adjoint code, as in rod_kernels (why: there)
 wp.set_module_options({"enable_backward": False})
 
 DEEP_INSIDE = -1

@@ -90,8 +90,7 @@ from endonav.devicesim.tasks import (
     episode_key,
 )
 
-# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
-# the time (CUDA and CPU)
+# no adjoint code, as in rod_kernels (why: there)
 wp.set_module_options({"enable_backward": False})
 
 # paper, "Testbed": action bounds

@@ -28,8 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
-# the time (CUDA and CPU)
+# no adjoint code, as in rod_kernels (why: there)
 wp.set_module_options({"enable_backward": False})
 
 

@@ -24,8 +24,9 @@ from __future__ import annotations
 
 import warp as wp
 
-# no Warp autodiff in endonav: without the adjoint code the modules compile in about half
-# the time (CUDA and CPU)
+# no Warp autodiff in endonav: without the adjoint code the modules compile several times
+# faster (seventh session, 2-core CPU: rod_kernels NVRTC sm_90 42 -> 4.4 s, clang 12 -> 4.7 s;
+# rod_parallel NVRTC 215 -> 11.5 s)
 wp.set_module_options({"enable_backward": False})
 
 MAX_TIP_ARCS = 4
