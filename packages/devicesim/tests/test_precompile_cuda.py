@@ -1,7 +1,7 @@
 """tools/precompile_cuda.py: CUDA binaries built without a GPU land where Warp's kernel cache
 looks for them (``<cache>/<version>/wp_<module>_<hash>/...sm90.cubin``)."""
 
-import importlib.util
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -12,18 +12,15 @@ import warp as wp
 TOOL = Path(__file__).resolve().parents[3] / "tools" / "precompile_cuda.py"
 
 
-def load_tool():
-    spec = importlib.util.spec_from_file_location("precompile_cuda", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def kernel_resources(path):
+    return runpy.run_path(str(TOOL))["kernel_resources"](path)
 
 
 def test_kernel_resources_names_a_file_that_is_not_a_cubin(tmp_path):
     bad = tmp_path / "x.cubin"
     bad.write_bytes(b"not an elf file at all")
     with pytest.raises(ValueError, match=r"x\.cubin: not an ELF64 file"):
-        load_tool().kernel_resources(str(bad))
+        kernel_resources(str(bad))
 
 
 def run(*args):
@@ -44,8 +41,7 @@ def test_precompile_writes_an_sm90_cubin_into_a_warp_kernel_cache(tmp_path):
     assert cubins[0].parent.name in res.stdout  # the table names what it wrote
     assert cubins[0].with_suffix("").with_suffix(".meta").exists()
     # --resources: registers and stack frame of the module's one kernel, from the cubin
-    tool = load_tool()
-    res_table = tool.kernel_resources(str(cubins[0]))
+    res_table = kernel_resources(str(cubins[0]))
     assert list(res_table) == [k for k in res_table if k.startswith("locate_and_measure_")]
     regs = res_table[next(iter(res_table))]["registers"]
     assert 1 <= regs <= 255 and f"| {next(iter(res_table))} | {regs} |" in res.stdout
