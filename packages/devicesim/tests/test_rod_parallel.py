@@ -77,3 +77,29 @@ def test_auto_picks_the_solver_measured_fastest_for_the_batch():
     assert choose_rod_solver(SolverConfig(rod_solver="pcr"), 16384, cuda=True) == "pcr"
     none = SolverConfig(pcr_max_envs=0, blocks_max_envs=0)
     assert choose_rod_solver(none, 1, cuda=True) == "thomas"
+
+
+@wp.kernel
+def _phase_rods_of(layout: rk.Layout, params: rk.Params, phase: int,
+                   out: wp.array(dtype=wp.vec2i)):
+    e, d = rk.phase_rod(layout, params, wp.tid(), phase)
+    out[wp.tid()] = wp.vec2i(e, d)
+
+
+def test_each_rod_solve_phase_launches_exactly_its_rods():
+    """rod_kernels.phase_rod: with 3 devices per env and the coaxial inner device 1, phase 0
+    lists every (env, device) once, phase 1 every one but device 1, phase 2 only device 1,
+    in env order (one thread each: no idle lanes in the pair's two solves)."""
+    layout = rk.Layout()
+    layout.n_devices = 3
+    params = rk.Params()
+    params.coax_inner = 1
+    params.coax_outer = 2
+    n_envs = 4
+    want = {0: [(e, d) for e in range(n_envs) for d in range(3)],
+            1: [(e, d) for e in range(n_envs) for d in (0, 2)],
+            2: [(e, 1) for e in range(n_envs)]}
+    for phase, rods in want.items():
+        out = wp.zeros(len(rods), dtype=wp.vec2i, device="cpu")
+        wp.launch(_phase_rods_of, len(rods), inputs=[layout, params, phase, out], device="cpu")
+        assert [tuple(int(v) for v in r) for r in out.numpy()] == rods

@@ -670,6 +670,25 @@ def inverse_mass(dev: Devices, d: int, u: wp.array(dtype=float), vb: int, i: int
 
 
 @wp.func
+def phase_rod(layout: Layout, params: Params, k: int, phase: int):
+    """(environment, device) of the k-th rod a rod-solve ``phase`` works on: phase 0 every rod,
+    1 all but the coaxial inner device, 2 only the inner device (``phase_rods`` counts them).
+    Launching only the phase's rods keeps a coaxial pair's warps full (with one thread per rod
+    of every device, half of each warp returned at once in phases 1 and 2)."""
+    nd = layout.n_devices
+    if phase == 1:
+        e = k / (nd - 1)
+        d = k - e * (nd - 1)
+        if d >= params.coax_inner:
+            d = d + 1
+        return e, d
+    if phase == 2:
+        return k, params.coax_inner
+    e = k / nd
+    return e, k - e * nd
+
+
+@wp.func
 def pair_lengths(layout: Layout, params: Params, inserted: wp.array(dtype=float), e: int):
     """The inner and outer device's inserted lengths of env e (zeros without a pair)."""
     l_in = float(0.0)
@@ -856,21 +875,19 @@ def _solve_rods_kernel(split: bool):
         phase: int,
         jac: RowJacobians,
     ):
-        """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal system
-        (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T dlambda.
-        ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner device and
-        2 only the inner one, so that the wire's free part is solved after the catheter that
-        carries the rest of it has moved. With ``split`` the rows' Jacobian pieces go to
-        ``jac`` and the kernel ends with dlambda in ``scratch_y``: the update is then applied one
-        thread per segment (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply),
-        taking the apply loop off the rod's serial chain. Same numbers either way."""
-        rod = wp.tid()
-        e = rod / layout.n_devices
-        d = rod - e * layout.n_devices
+        """One XPBD iteration for a whole rod: assemble and solve the block-tridiagonal
+        system (block Thomas algorithm), then apply dx = W J^T dlambda, dtheta = W_theta J^T
+        dlambda. ``phase`` 0 solves every rod; with a coaxial pair, 1 solves all but the inner
+        device and 2 only the inner one, so that the wire's free part is solved after the
+        catheter that carries the rest of it has moved (one thread per rod of the phase:
+        phase_rod). With ``split`` the rows' Jacobian pieces go to ``jac`` and the kernel ends
+        with dlambda in ``scratch_y``: the update is then applied one thread per segment
+        (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply), taking the apply
+        loop off the rod's serial chain. Same numbers either way."""
+        e, d = phase_rod(layout, params, wp.tid(), phase)
         if fault[e] != 0:
             return
-        if (phase == 1 and d == params.coax_inner) or (phase == 2 and d != params.coax_inner):
-            return
+        rod = e * layout.n_devices + d
         insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
             laid_rest = unpack_rods(rods)
         n = dev.n_vertices[d]

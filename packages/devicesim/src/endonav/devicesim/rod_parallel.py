@@ -60,6 +60,7 @@ from endonav.devicesim.rod_kernels import (
     eliminate_with,
     inverse66_d,
     pair_lengths,
+    phase_rod,
     rod_context,
     rod_step_scale,
     row_coupling,
@@ -225,14 +226,14 @@ def pcr_finish(
 
 
 @wp.func
-def twisted_thread(layout: Layout, dev: Devices, tid: int):
-    """Thread ``tid`` of the two-per-rod kernels: (environment, device, side 0/1, rows ns,
-    middle row m = ns / 2, first row's index sb)."""
-    rod = tid / 2
-    e = rod / layout.n_devices
-    d = rod - e * layout.n_devices
+def twisted_thread(layout: Layout, dev: Devices, params: Params, tid: int, phase: int):
+    """Thread ``tid`` of the two-per-rod kernels, two threads per rod of ``phase``
+    (rod_kernels.phase_rod): (environment, device, side 0/1, rows ns, middle row m = ns / 2,
+    first row's index sb)."""
+    k = tid / 2
+    e, d = phase_rod(layout, params, k, phase)
     ns = dev.n_vertices[d] - 1
-    return e, d, tid - 2 * rod, ns, ns / 2, e * layout.segments_per_env + dev.segment_offset[d]
+    return e, d, tid - 2 * k, ns, ns / 2, e * layout.segments_per_env + dev.segment_offset[d]
 
 
 @wp.func
@@ -277,7 +278,7 @@ def twisted_sweep(
     half the rod. Each stores G or H into ``scratch_g`` and y or z over D in ``rhs`` at its
     own rows (row j's D is read only by the thread that overwrites it, just before); row m is
     left alone."""
-    e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
+    e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
     if skip_segment(params, fault, e, d, phase):
         return
     p_prev = wp.spatial_matrixd()
@@ -318,7 +319,7 @@ def twisted_fused_sweep(
     row j - 1, so it assembles row j - 1 one step ahead). Both store the Jacobian pieces of
     their rows for apply_updates. Then ``twisted_back`` and ``apply_updates`` as for
     "blocks"."""
-    e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
+    e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
     if skip_segment(params, fault, e, d, phase):
         return
     insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
@@ -393,7 +394,7 @@ def twisted_back(
     down (x_j = z_j - H_j x_{j-1}); dlambda into ``dlam`` (lambda += dlambda in apply_updates).
     Nothing read here is written here, so the two sides need no ordering. Side 0 owns the
     middle row."""
-    e, d, side, ns, m, sb = twisted_thread(layout, dev, wp.tid())
+    e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
     if skip_segment(params, fault, e, d, phase):
         return
     x_mid = twisted_middle(sb, ns, diag, upper, rhs, scratch_g)
@@ -425,13 +426,11 @@ def step_scales(
 ):
     """Each rod's damped-step factor (``rod_kernels.rod_step_scale``, SolverConfig.max_step)
     from its solved dlambda, for apply_updates. One thread per rod."""
-    rod = wp.tid()
-    e = rod / layout.n_devices
-    d = rod - e * layout.n_devices
-    if skip_segment(params, fault, e, d, phase):
+    e, d = phase_rod(layout, params, wp.tid(), phase)
+    if fault[e] != 0:
         return
     l_in, l_out = pair_lengths(layout, params, rods.inserted, e)
-    scale[rod] = rod_step_scale(
+    scale[e * layout.n_devices + d] = rod_step_scale(
         dev, d, params, rods.u, rods.contact_normal, rods.slaved,
         e * layout.vertices_per_env + dev.vertex_offset[d],
         e * layout.segments_per_env + dev.segment_offset[d], dev.n_vertices[d], l_in, l_out,

@@ -221,9 +221,8 @@ class SolverCosseratDirect:
         if self.rod_solver == "auto":
             self.rod_solver = choose_rod_solver(cfg, m.n_envs, wp.get_device(m.device).is_cuda)
         cuda = wp.get_device(m.device).is_cuda
-        sms = wp.get_device(m.device).sm_count if cuda else 1
-        self._rod_block = rod_block_dim(cfg, m.n_envs * m.n_devices, sms)
-        self._rod2_block = rod_block_dim(cfg, 2 * m.n_envs * m.n_devices, sms)
+        self._sms = wp.get_device(m.device).sm_count if cuda else 1
+        self._rod_block = rod_block_dim(cfg, m.n_envs * m.n_devices, self._sms)
         self._split_apply = self.rod_solver == "thomas" and (
             cfg.thomas_apply == "parallel" or (cfg.thomas_apply == "auto" and cuda))
         with wp.ScopedDevice(m.device):
@@ -381,20 +380,24 @@ class SolverCosseratDirect:
         dev = m.device
         rods = self._rod_arrays(s)
         n_seg = m.n_envs * m.segments_per_env
+        # the phase's rods only (rod_kernels.phase_rod): all, all but the inner device, or it
+        n_rods = m.n_envs * {0: m.n_devices, 1: m.n_devices - 1, 2: 1}[phase]
+        block = rod_block_dim(self.config, n_rods, self._sms)
+        block2 = rod_block_dim(self.config, 2 * n_rods, self._sms)
         if self.rod_solver == "thomas":
             kernel = rk.solve_rods_split if self._split_apply else rk.solve_rods
-            launch(kernel, m.n_envs * m.n_devices, device=dev, block_dim=self._rod_block,
+            launch(kernel, n_rods, device=dev, block_dim=block,
                    inputs=[m.layout, m.dev, p, s.fault, rods, self._g, self._y, phase,
                            self._jac])
             if self._split_apply:
-                self._apply_rows(s, p, phase, rods, launch)
+                self._apply_rows(s, p, phase, rods, launch, n_rods, block)
             return
         sets, jac = self._pcr, self._jac
         a0, b0, c0, d0, binv0 = sets[0]
         pcr = self.rod_solver == "pcr"
-        rods2 = 2 * m.n_envs * m.n_devices
+        rods2 = 2 * n_rods
         if self.rod_solver == "twisted":
-            launch(rp.twisted_fused_sweep, rods2, device=dev, block_dim=self._rod2_block,
+            launch(rp.twisted_fused_sweep, rods2, device=dev, block_dim=block2,
                    inputs=[m.layout, m.dev, p, s.fault, rods, phase, b0, c0, d0, self._g, jac])
         else:
             launch(rp.assemble_blocks, n_seg, device=dev, inputs=[
@@ -408,20 +411,21 @@ class SolverCosseratDirect:
             launch(rp.pcr_finish, n_seg, device=dev, inputs=[
                 m.layout, m.dev, p, s.fault, phase, last[3], last[4], self._y])
         elif self.rod_solver == "blocks":
-            launch(rp.twisted_sweep, rods2, device=dev, block_dim=self._rod2_block, inputs=[
+            launch(rp.twisted_sweep, rods2, device=dev, block_dim=block2, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g])
         if not pcr:
-            launch(rp.twisted_back, rods2, device=dev, block_dim=self._rod2_block, inputs=[
+            launch(rp.twisted_back, rods2, device=dev, block_dim=block2, inputs=[
                 m.layout, m.dev, p, s.fault, phase, b0, c0, d0, self._g, self._y])
-        self._apply_rows(s, p, phase, rods, launch)
+        self._apply_rows(s, p, phase, rods, launch, n_rods, block)
 
-    def _apply_rows(self, s: State, p, phase: int, rods: rk.RodArrays, launch) -> None:
+    def _apply_rows(self, s: State, p, phase: int, rods: rk.RodArrays, launch, n_rods: int,
+                    block: int) -> None:
         """The update from the solved dlambda (``self._y``) and the stored Jacobian pieces, one
-        thread per segment, after each rod's damped-step factor (SolverConfig.max_step)."""
+        thread per segment, after each of the phase's ``n_rods`` rods' damped-step factor
+        (SolverConfig.max_step)."""
         m = self.model
         if self.config.max_step > 0:
-            launch(rp.step_scales, m.n_envs * m.n_devices, device=m.device,
-                   block_dim=self._rod_block,
+            launch(rp.step_scales, n_rods, device=m.device, block_dim=block,
                    inputs=[m.layout, m.dev, p, s.fault, rods, phase, self._y, self._scale])
         launch(rp.apply_updates, m.n_envs * m.segments_per_env, device=m.device, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
