@@ -19,7 +19,7 @@ def trees():
 
 @pytest.mark.parametrize("devices, steps, max_faults", [
     ("wire", 800, 4),            # 2400 env-steps; measured 1 (5 before the length limits)
-    ("wire+catheter", 300, 8),   # 900 env-steps; measured 4 (6 before)
+    ("wire+catheter", 300, 8),   # 900 env-steps; measured 1 (seventh session), 4 earlier
 ])
 def test_random_soak_stays_in_the_lumen_and_finite(trees, devices, steps, max_faults):
     lines = []
@@ -28,6 +28,9 @@ def test_random_soak_stays_in_the_lumen_and_finite(trees, devices, steps, max_fa
     assert res["envs"] * steps >= 900
     assert res["nonfinite_faults"] == 0, lines
     assert res["max_penetration_mm"] < TOLERANCE_MM, res["worst"]
+    if res["worst"] is not None:  # some vertex touched the wall: where
+        assert res["worst"]["device"] in {"guidewire_0035", "mp_catheter_0441"}
+        assert res["worst"]["carried"] in (False, devices == "wire+catheter")
     print(devices, "faults", res["faults"], "of", res["envs"] * steps, "worst mm",
           round(res["max_penetration_mm"], 4), "s/step", round(res["seconds_per_control_step"], 4))
     assert res["faults"] <= max_faults, lines

@@ -143,7 +143,11 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                 k = int(np.argmax(pen))
                 if pen[k] > worst:
                     worst = float(pen[k])
-                    worst_where = {"step": step, "env": e, "vertex": k,
+                    d = int(np.searchsorted(np.cumsum([dv.n_vertices for dv in devs]), k,
+                                            side="right"))
+                    worst_where = {"step": step, "env": e, "vertex": k, "device": devs[d].name,
+                                   # a wire vertex carried inside the catheter (on its axis)
+                                   "carried": bool(solver._slaved.numpy().reshape(ne, -1)[e, k]),
                                    "inserted": ins.reshape(ne, nd)[e].tolist()}
     elapsed = time.perf_counter() - t0
     per_patient = {names[v]: sum(env_vasc[e] == v for e in fault_log) for v in ids}
