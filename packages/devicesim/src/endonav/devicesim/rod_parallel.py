@@ -279,7 +279,7 @@ def twisted_sweep(
     own rows (row j's D is read only by the thread that overwrites it, just before); row m is
     left alone."""
     e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
-    if skip_segment(params, fault, e, d, phase):
+    if fault[e] != 0:  # the thread is the phase's already (phase_rod)
         return
     p_prev = wp.spatial_matrixd()
     v_prev = wp.spatial_vectord()
@@ -320,7 +320,7 @@ def twisted_fused_sweep(
     their rows for apply_updates. Then ``twisted_back`` and ``apply_updates`` as for
     "blocks"."""
     e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
-    if skip_segment(params, fault, e, d, phase):
+    if fault[e] != 0:  # the thread is the phase's already (phase_rod)
         return
     insertion_frame, rotation, u, x, q, lam, contact_normal, inserted, slaved, tip_shape, \
         laid_rest = unpack_rods(rods)
@@ -395,7 +395,7 @@ def twisted_back(
     Nothing read here is written here, so the two sides need no ordering. Side 0 owns the
     middle row."""
     e, d, side, ns, m, sb = twisted_thread(layout, dev, params, wp.tid(), phase)
-    if skip_segment(params, fault, e, d, phase):
+    if fault[e] != 0:  # the thread is the phase's already (phase_rod)
         return
     x_mid = twisted_middle(sb, ns, diag, upper, rhs, scratch_g)
     x_next = x_mid
