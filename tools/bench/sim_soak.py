@@ -46,6 +46,8 @@ def main(argv=None):
                     help="SolverConfig.length_passes (pairs of segment-length passes)")
     ap.add_argument("--solver", nargs="*", default=[], metavar="KEY=VALUE",
                     help="more SolverConfig overrides, applied last (e.g. max_step=0)")
+    ap.add_argument("--segment-samples", type=int, default=3,
+                    help="points checked inside every segment besides the vertices")
     ap.add_argument("--out", default=None)
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -74,7 +76,8 @@ def main(argv=None):
             k: getattr(extra, k) for k in (kv.partition("=")[0] for kv in args.solver)})
     result = soak(trees, args.steps, args.envs_per_patient, args.devices, args.device,
                   args.seed, args.hold, args.check_every, config=config,
-                  max_inserted=args.max_inserted, friction=args.friction, reset=args.reset)
+                  max_inserted=args.max_inserted, friction=args.friction, reset=args.reset,
+                  segment_samples=args.segment_samples)
     print(json.dumps(result, indent=1))
     if args.out:
         with open(args.out, "w") as f:

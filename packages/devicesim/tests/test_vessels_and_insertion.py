@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import warp as wp
-from devicesim_helpers import bend_tube
+from devicesim_helpers import beam, bend_tube
 
 from endonav.devicesim import (
     GUIDEWIRE_0035,
@@ -368,45 +368,62 @@ def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
         assert np.array_equal(a, b)
 
 
+STATE_FIELDS = ("positions", "velocities", "orientations", "angular_velocities",
+                "material_coords", "inserted_length", "rotation", "fault", "tip_shape",
+                "laid_rest")
+
+
 @pytest.mark.parametrize("case", ["soft_hold", "defaults", "damped"])
 def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(case):
     """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks"
     (parallel assembly and update around a serial elimination), "twisted" (the same
-    elimination assembling as it goes) and "thomas" (one thread per
-    rod) solve the same block-tridiagonal systems: wire + catheter pushed and turned round the
-    bend tube for 5 control steps end within float32 round-off of each other (positions ~100
-    mm: 1 ulp = 7.6e-6 mm), with the same contacts and no fault. "soft_hold": the wire held
-    at the wall like the catheter (0.9); "defaults": its stiff hold (0.999), where PCR's
-    eliminations lose more digits (within 1e-3 mm and 5e-3 in the quaternions; measured
-    4-6e-4 and 1.8e-3; blocks and twisted stay at 2e-4); "damped": max_step 0.02
-    mm, which binds (the rods end 1.6 mm from where they do without), within 1e-3 mm (the
-    step's scale is a maximum over the rod, so round-off moves it a little every solve)."""
+    elimination assembling as it goes) and "thomas" (one thread per rod) solve the same
+    block-tridiagonal systems: along the Thomas trajectory of wire + catheter pushed and turned
+    round the bend tube (100 substeps, 5 control steps), every solver starts each substep from
+    the same state and ends it within float32 round-off (positions ~100 mm: 1 ulp = 7.6e-6
+    mm), with the same contacts and no fault. Blocks and twisted: 1 ulp in positions and
+    quaternions (bounds 2e-5 mm, 1e-6). PCR: "soft_hold", the wire held at the wall like the
+    catheter (0.9), and "damped", max_step 0.02 mm (it binds: the rods end 1.6 mm from where
+    they do without), measured 1.5e-5 mm / 7.8e-6 (bounds 1e-4, 1e-4); "defaults", the wire's
+    stiff hold (0.999), where PCR's eliminations lose more digits: 4.7e-4 mm / 5.9e-3 (bounds
+    1e-3, 1e-2). (Compared after 5 whole steps instead, the trajectories part by up to 0.24 mm
+    from PCR's round-off: a segment-length limit or a damped step that binds in one and not
+    the other turns a 1e-4 mm difference into 0.1 mm in a substep.)"""
     kw = {"soft_hold": {"inner_contact_filter": None, "max_step": 0.0}, "defaults": {},
           "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
-    out = {}
-    for mode in ("thomas", "pcr", "blocks", "twisted"):
-        model, state, control, solver = pair_in_bend(SolverConfig(rod_solver=mode, **kw))
-        assert solver.rod_solver == mode
-        for _ in range(5):
-            solver.step(state, state, control)
-        out[mode] = (state.positions.numpy(), state.orientations.numpy(),
-                     state.fault.numpy(), solver._contact_normal.numpy())
-    x0, q0, f0, c0 = out["thomas"]
-    assert not f0.any()
+    sims = {mode: pair_in_bend(SolverConfig(rod_solver=mode, **kw))
+            for mode in ("thomas", "pcr", "blocks", "twisted")}
+    for mode, sim in sims.items():
+        assert sim[3].rod_solver == mode
+    model, state, control, solver = sims["thomas"]
+    p = solver.params((1.0 / 7.5) / solver.config.substeps)
+    worst = {mode: [0.0, 0.0] for mode in sims}
+    for _ in range(5 * solver.config.substeps):
+        start = {f: getattr(state, f).numpy().copy() for f in STATE_FIELDS}
+        solver._substep(state, control, p, wp.launch)
+        x0, q0 = state.positions.numpy(), state.orientations.numpy()
+        c0 = np.linalg.norm(solver._contact_normal.numpy(), axis=1) > 0.5
+        assert not state.fault.numpy().any()
+        for mode in ("pcr", "blocks", "twisted"):
+            _, st, ctl, sol = sims[mode]
+            for f in STATE_FIELDS:
+                getattr(st, f).assign(start[f])
+            sol._substep(st, ctl, p, wp.launch)
+            worst[mode][0] = max(worst[mode][0], np.abs(st.positions.numpy() - x0).max())
+            worst[mode][1] = max(worst[mode][1], np.abs(st.orientations.numpy() - q0).max())
+            assert not st.fault.numpy().any(), mode
+            assert np.array_equal(
+                np.linalg.norm(sol._contact_normal.numpy(), axis=1) > 0.5, c0), mode
+    for mode in ("blocks", "twisted"):
+        assert worst[mode][0] < 2e-5 and worst[mode][1] < 1e-6, (mode, worst[mode])
+    bound = (1e-3, 1e-2) if case == "defaults" else (1e-4, 1e-4)
+    assert worst["pcr"][0] < bound[0] and worst["pcr"][1] < bound[1], worst["pcr"]
     if case == "damped":
+        x_damped = state.positions.numpy()
         model, state, control, solver = pair_in_bend(SolverConfig(**{**kw, "max_step": 0.0}))
         for _ in range(5):
             solver.step(state, state, control)
-        assert np.abs(state.positions.numpy() - x0).max() > 0.5
-    for mode in ("pcr", "blocks", "twisted"):
-        tol = 2e-4 if case == "soft_hold" or (case == "defaults" and mode != "pcr") else 1e-3
-        x1, q1, f1, c1 = out[mode]
-        assert np.abs(x0 - x1).max() < tol, mode
-        assert np.abs(q0 - q1).max() < (5e-3 if tol > 2e-4 and mode == "pcr"
-                                        and case == "defaults" else 0.1 * tol), mode
-        assert np.array_equal(f0, f1), mode
-        assert np.array_equal(np.linalg.norm(c0, axis=1) > 0.5,
-                              np.linalg.norm(c1, axis=1) > 0.5), mode
+        assert np.abs(state.positions.numpy() - x_damped).max() > 0.5
     # "auto" keeps the Thomas path on the CPU; a bad name is refused
     b = ModelBuilder([GUIDEWIRE_0035])
     b.add_envs([b.add_vasculature(TubeSet.from_polyline(*bend_tube()))])
@@ -524,3 +541,115 @@ def test_length_passes_restore_a_segment_the_wall_projection_stretched():
             assert max(ys) <= ys[0] + 1e-6  # vertex 1 never moved towards its wall
         else:
             assert ys[-1] > ys[0] + 1e-3  # free, it is pulled towards the displaced tip
+
+
+@pytest.mark.parametrize("spacing", [2.0, 5.0])
+def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_amounts(
+        spacing):
+    """contact_kernels.contain_midpoints on a 3-vertex rod with 8 mm segments along +x: with
+    ``chord_spacing`` 2 mm each segment keeps 3 chord points (t = 1/4, 1/2, 3/4), with 5 mm only
+    its midpoint; the first plane of segment 0 (y <= -0.3) then binds the point at t = 1/4 (or
+    1/2), 0.3 mm beyond it, and the ends move by 0.3 (1 - t) / s and 0.3 t / s along -y, s = (1 -
+    t)^2 + t^2, which puts that point on its plane; segment 1 ends at the pinned proximal vertex,
+    so its last point's plane (0.2 mm beyond) moves only vertex 1, by 0.2 / (1 - t)."""
+    from endonav.devicesim import contact_kernels as ck
+
+    dv, model = beam(n_vertices=3, length=16.0)
+    state = model.state()
+    x0 = state.positions.numpy().copy()
+    assert np.allclose(np.diff(x0[:, 0]), -8.0, atol=1e-4)  # vertex 0 is the free end
+    m, t0 = (3, 0.25) if spacing == 2.0 else (1, 0.5)
+    planes = np.zeros((3 * 3, 4), np.float32)
+    planes[0] = (0.0, 1.0, 0.0, -0.3)  # segment 0, its first chord point
+    x_last = x0[1] + (m / (m + 1)) * (x0[2] - x0[1])
+    planes[3 + m - 1] = (0.0, 0.0, 1.0, x_last[2] - 0.2)  # segment 1, its last point
+    pos = wp.array(x0, dtype=wp.vec3)
+    normal = wp.zeros(3, dtype=wp.vec3)
+    for parity in (0, 1):
+        wp.launch(ck.contain_midpoints, 3, inputs=[
+            model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
+            normal, state.material_coords, 3, spacing])
+    out = pos.numpy()
+    s = (1 - t0) ** 2 + t0 ** 2
+    t1 = m / (m + 1)
+    assert out[0, 1] == pytest.approx(x0[0, 1] - 0.3 * (1 - t0) / s, abs=1e-5)
+    assert out[1, 1] == pytest.approx(x0[1, 1] - 0.3 * t0 / s, abs=1e-5)
+    assert (out[0] + t0 * (out[1] - out[0]))[1] == pytest.approx(-0.3, abs=1e-5)
+    assert out[1, 2] == pytest.approx(x0[1, 2] - 0.2 / (1 - t1), abs=1e-5)
+    assert np.array_equal(out[2], x0[2])  # pinned
+    # the touching points' normals go to both ends (segment 1, launched second, last)
+    assert np.array_equal(normal.numpy(), [[0, 1, 0], [0, 0, 1], [0, 0, 1]])
+
+
+def test_long_segments_keep_their_chord_points_in_a_tight_bend():
+    """A straight-tipped wire of 15 vertices spread evenly over its inserted length (segments
+    up to 10.6 mm) pushed 20 -> 148 mm through a 90 degree bend of 6 mm centreline radius in a
+    1.5 mm tube: with the midpoint alone contained (``chord_points`` 1) the chords between the
+    contained points cut the inner wall by more than 0.4 mm (measured 0.55); with 3 points per
+    long segment (the default) no point along any segment (15 per segment checked) is more
+    than 0.2 mm beyond the wall (measured 0.14)."""
+    from dataclasses import replace
+
+    rb = 6.0
+    pts = [[x, 0.0, 0.0] for x in np.arange(0.0, 40.0, 0.5)]
+    pts += [[40.0 + rb * np.sin(a), rb - rb * np.cos(a), 0.0]
+            for a in np.linspace(0.0, np.pi / 2, 40)[1:]]
+    pts += [[40.0 + rb, y, 0.0] for y in np.arange(rb + 0.5, rb + 80.0, 0.5)]
+    pts = np.array(pts)
+    tube = TubeSet.from_polyline(pts, np.full(len(pts), 1.5))
+    dv = replace(GUIDEWIRE_0035, name="coarse", n_vertices=15, tip_arcs=())
+    frac = np.linspace(0.0, 1.0, 17)[1:-1]
+    worst = {}
+    for chord_points in (1, 3):
+        b = ModelBuilder([dv], initial_inserted=[20.0], uniform_spacing=True, friction=0.1)
+        b.add_envs([b.add_vasculature(tube)])
+        model = b.finalize("cpu")
+        state, track = push(model, 24, config=SolverConfig(chord_points=chord_points))
+        assert state.fault.numpy()[0] == 0
+        assert state.inserted_length.numpy()[0] == pytest.approx(20 + 24 * 40 / 7.5, abs=0.01)
+        chords = track[:, :-1, None] + frac[None, None, :, None] * np.diff(track, axis=1)[
+            :, :, None]
+        worst[chord_points] = (tube.signed_distance(chords.reshape(-1, 3)) + dv.radius).max()
+    assert worst[1] > 0.4
+    assert worst[3] < 0.2
+
+
+@wp.kernel
+def _distribution_kernel(dev: rk.Devices, d: int, n: int, lengths: wp.array(dtype=float),
+                         u: wp.array2d(dtype=float)):
+    k = wp.tid()
+    law = rk.spacing_for(dev, d, n, lengths[k])
+    for i in range(n):
+        u[k, i] = rk.material_coordinate(law, i, n, lengths[k])
+
+
+def test_the_kernels_vertex_distribution_matches_the_float64_reference_at_every_length():
+    """rod_kernels.spacing_for / material_coordinate (every substep's resampling) against the
+    NumPy float64 reference (env.material_coordinates) for both catalogue devices over their
+    whole insertion range, densest just past the length at which the distribution stops being
+    uniform ((n - 1) h_tip: 59.5 mm for the wire, 79.5 mm for the catheter). There the ramp's
+    slope is tiny and log(1 + b u / a) / b in float32 lost every digit: the catheter's vertices
+    at 79.5 mm came out at 0, 0, 0, 3, 3, 3, ... mm, a zero-length tip segment whose zero mass
+    made the next prediction non-finite (the eighth session's soak, seed 2)."""
+    from endonav.devicesim.env import material_coordinates
+
+    b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
+    b.add_free_envs(1)
+    model = b.finalize("cpu")
+    for d, dv in enumerate((GUIDEWIRE_0035, MP_CATHETER_0441)):
+        knee = (dv.n_vertices - 1) * dv.h_tip
+        lengths = np.concatenate([
+            knee + np.geomspace(1e-5, 5.0, 200), knee - np.geomspace(1e-5, 5.0, 20),
+            np.linspace(dv.min_inserted_length, dv.length, 300)])
+        lengths = lengths.astype(np.float32)
+        out = wp.zeros((len(lengths), dv.n_vertices), dtype=float)
+        wp.launch(_distribution_kernel, len(lengths), inputs=[
+            model.dev, d, dv.n_vertices, wp.array(lengths, dtype=float), out])
+        u = out.numpy()
+        ref = material_coordinates(dv, lengths.astype(np.float64))
+        # float32 output: ~1e-7 of the length
+        assert np.all(np.abs(u - ref) < 1e-3 + 1e-6 * lengths[:, None])
+        seg = np.diff(u, axis=1)
+        # no degenerate segment: none shorter than h_tip, or than a uniform spread when short
+        shortest = np.minimum(dv.h_tip, lengths / (dv.n_vertices - 1))
+        assert np.all(seg.min(axis=1) > 0.999 * shortest)

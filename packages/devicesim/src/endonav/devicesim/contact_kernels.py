@@ -2,8 +2,9 @@
 coaxial coupling that carries the guidewire inside the catheter as one combined rod.
 
 Both are position-based projections (Mueller et al. 2007, Macklin et al. 2014 for the
-friction): after the rod solve, every vertex and every segment midpoint whose distance to the
-wall is less than the device radius is moved back along the wall normal; the tangential motion
+friction): after the rod solve, every vertex and every chord point of a segment (its midpoint,
+more on a long segment) whose distance to the wall is less than the device radius is moved
+back along the wall normal; the tangential motion
 of the substep is then cancelled up to mu times that correction (static friction) or reduced
 by it (kinetic friction).
 """
@@ -116,10 +117,15 @@ def find_contacts(
     refresh: int,
     moved: wp.array(dtype=wp.int32),
     slaved: wp.array(dtype=wp.int32),
+    u: wp.array(dtype=float),
+    chord_points: int,
+    chord_spacing: float,
 ):
     """Contact generation, once per substep from the positions at its start: every vertex and
-    every segment midpoint within ``CONTACT_RANGE`` of the wall gets the wall's tangent plane
-    there, (n, c) with the condition n . p <= c (n outward, the device radius included).
+    every chord point of a segment (its midpoint, and on a segment longer than twice
+    ``chord_spacing`` more: ``chord_count``) within ``CONTACT_RANGE`` of the wall gets the
+    wall's tangent plane there, (n, c) with the condition n . p <= c (n outward, the device
+    radius included); the chord points' planes are ``segment_plane[tid * chord_points + j]``.
     Within the substep the iterations keep the rod on the inner side of these planes. One
     fixed plane per point per substep means a point in the crease where two tubes meet does
     not flip between their normals from one iteration to the next (it did, and jammed).
@@ -151,16 +157,15 @@ def find_contacts(
         if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
             return
     has_vertex_plane = False
-    has_segment_plane = False
+    sp = tid * chord_points
     if refresh == 0:
         vertex_plane[tid] = wp.vec4(0.0)
-        segment_plane[tid] = wp.vec4(0.0)
+        for j in range(chord_points):
+            segment_plane[sp + j] = wp.vec4(0.0)
         contact_normal[tid] = wp.vec3(0.0)
     else:
         pv = vertex_plane[tid]
-        ps = segment_plane[tid]
         has_vertex_plane = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2] > 0.5
-        has_segment_plane = ps[0] * ps[0] + ps[1] * ps[1] + ps[2] * ps[2] > 0.5
     if g < 0 or fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
@@ -174,7 +179,8 @@ def find_contacts(
             vertex_plane[tid] = wp.vec4(0.0)
             contact_normal[tid] = wp.vec3(0.0)
             if slaved[tid + 1] != 0:
-                segment_plane[tid] = wp.vec4(0.0)
+                for j in range(chord_points):
+                    segment_plane[sp + j] = wp.vec4(0.0)
                 return
         else:
             hit = wall_distance(walls, g, p, radius)
@@ -183,11 +189,35 @@ def find_contacts(
                                               has_vertex_plane)
                 if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: new plane
                     contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
-        mid = 0.5 * (p + x_start[tid + 1])
-        hit = wall_distance(walls, g, mid, radius)
-        if hit[3] + radius > -CONTACT_RANGE:
-            segment_plane[tid] = plane_for(hit, mid, radius, segment_plane[tid],
-                                           has_segment_plane)
+        b = x_start[tid + 1]
+        m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+        # the midpoint first (point m / 2); the others lie within half the segment of it, so
+        # a midpoint deeper inside than that plus CONTACT_RANGE spares their queries
+        for k in range(m):
+            j = (k + m / 2) % m
+            q = p + (float(j + 1) / float(m + 1)) * (b - p)
+            hit = wall_distance(walls, g, q, radius)
+            if hit[3] + radius > -CONTACT_RANGE:
+                segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
+                                                  has_plane(segment_plane[sp + j]))
+            elif k == 0 and hit[3] + radius < -CONTACT_RANGE - 0.5 * wp.length(b - p):
+                break
+
+
+@wp.func
+def chord_count(rest: float, spacing: float, max_points: int):
+    """How many chord points of a segment of rest length ``rest`` are kept inside the wall:
+    1 (the midpoint), or 2^k - 1 evenly spaced ones (k >= 2) so that none is more than
+    ``spacing`` from the next, at most ``max_points``."""
+    m = int(1)
+    while 2 * m + 1 <= max_points and rest > float(m + 1) * spacing:
+        m = 2 * m + 1
+    return m
+
+
+@wp.func
+def has_plane(plane: wp.vec4):
+    return plane[0] * plane[0] + plane[1] * plane[1] + plane[2] * plane[2] > 0.5
 
 
 @wp.func
@@ -258,9 +288,17 @@ def contain_midpoints(
     segment_plane: wp.array(dtype=wp.vec4),
     x: wp.array(dtype=wp.vec3),
     contact_normal: wp.array(dtype=wp.vec3),
+    u: wp.array(dtype=float),
+    chord_points: int,
+    chord_spacing: float,
 ):
-    """Keep segment midpoints inside too, so no segment cuts a bend or a carina.
-    Launched twice (even, odd segments) so that no two threads move the same vertex."""
+    """Keep the chord points of every segment inside too (its midpoint, more on a long
+    segment: find_contacts), so no segment cuts a bend or a carina. A point at t along the
+    segment that is ``depth`` beyond its plane moves its ends by depth (1 - t) / s and depth t /
+    s along the normal, s = (1 - t)^2 + t^2 (the point then moves by depth: equal masses), or
+    only the distal end, by depth / (1 - t), where the proximal one is pinned; the points of one
+    segment in turn. Launched twice (even, odd segments) so that no two threads move the same
+    vertex."""
     tid = wp.tid()
     e, d, i = vertex_owner(layout, dev, tid)
     if fault[e] != 0:
@@ -268,22 +306,25 @@ def contain_midpoints(
     n = dev.n_vertices[d]
     if i >= n - 1 or (i % 2) != parity:
         return
-    pl = segment_plane[tid]
-    nrm = wp.vec3(pl[0], pl[1], pl[2])
-    if wp.length_sq(nrm) < 0.5:
-        return
-    a = x[tid]
-    b = x[tid + 1]
-    depth = wp.dot(nrm, 0.5 * (a + b)) - pl[3]
-    if depth > -CONTACT_SKIN:
-        contact_normal[tid] = nrm
-        contact_normal[tid + 1] = nrm
-    if depth > 0.0:
-        if i == n - 2:
-            x[tid] = a - 2.0 * depth * nrm  # b is pinned
-        else:
-            x[tid] = a - depth * nrm
-            x[tid + 1] = b - depth * nrm
+    m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+    for j in range(m):
+        pl = segment_plane[tid * chord_points + j]
+        nrm = wp.vec3(pl[0], pl[1], pl[2])
+        if wp.length_sq(nrm) > 0.5:
+            t = float(j + 1) / float(m + 1)
+            a = x[tid]
+            b = x[tid + 1]
+            depth = wp.dot(nrm, a + t * (b - a)) - pl[3]
+            if depth > -CONTACT_SKIN:
+                contact_normal[tid] = nrm
+                contact_normal[tid + 1] = nrm
+            if depth > 0.0:
+                if i == n - 2:
+                    x[tid] = a - (depth / (1.0 - t)) * nrm  # b is pinned
+                else:
+                    s = (1.0 - t) * (1.0 - t) + t * t
+                    x[tid] = a - (depth * (1.0 - t) / s) * nrm
+                    x[tid + 1] = b - (depth * t / s) * nrm
 
 
 @wp.func

@@ -77,7 +77,11 @@ from endonav.devicesim.observation import (
     points_along,
 )
 from endonav.devicesim.pathlength import CenterlineGraph, PathLengthTables
-from endonav.devicesim.rod_kernels import capture_laid_rest
+from endonav.devicesim.rod_kernels import (
+    capture_laid_rest,
+    material_coordinate_d,
+    spacing_law,
+)
 from endonav.devicesim.solver import CONTROL_DT, SolverConfig, SolverCosseratDirect
 from endonav.devicesim.tasks import (
     Episode,
@@ -247,28 +251,6 @@ _F64 = wp.float64
 
 
 @wp.func
-def _phi(a: wp.float64, b: wp.float64, hs: wp.float64, ramp: wp.float64, u: wp.float64):
-    if b <= _F64(1.0e-9):
-        return u / a
-    bs = wp.max(b, _F64(1.0e-12))
-    part = wp.log(_F64(1.0) + bs * wp.min(u, ramp) / a) / bs
-    if u <= ramp:
-        return part
-    return part + (u - ramp) / hs
-
-
-@wp.func
-def _phi_inv(a: wp.float64, b: wp.float64, hs: wp.float64, ramp: wp.float64, p: wp.float64):
-    if b <= _F64(1.0e-9):
-        return p * a
-    bs = wp.max(b, _F64(1.0e-12))
-    p_ramp = wp.log(_F64(1.0) + bs * ramp / a) / bs
-    if p <= p_ramp:
-        return a * (wp.exp(bs * p) - _F64(1.0)) / bs
-    return ramp + (p - p_ramp) * hs
-
-
-@wp.func
 def _qmul(a: wp.vec4d, b: wp.vec4d):
     return wp.vec4d(a[3] * b[0] + a[0] * b[3] + a[1] * b[2] - a[2] * b[1],
                     a[3] * b[1] - a[0] * b[2] + a[1] * b[3] + a[2] * b[0],
@@ -346,22 +328,7 @@ def lay_rods_kernel(
     ramp = dev_f[d, 2]
     length = env_arc[e]
     ell = wp.clamp(length - dev_f[d, 5], dev_f[d, 3], dev_f[d, 4])
-    segs = _F64(float(n - 1))
-    # material_coordinates: lower h_shaft until the n vertices fit a short insertion
-    total = _phi(a, (hs - a) / ramp, hs, ramp, ell)
-    lo = _F64(a)
-    hi = _F64(hs)
-    for _it in range(40):
-        mid = _F64(0.5) * (lo + hi)
-        if _phi(a, (mid - a) / ramp, mid, ramp, ell) > segs:
-            lo = mid
-        else:
-            hi = mid
-    h2 = _F64(hs)
-    if total < segs:
-        h2 = _F64(0.5) * (lo + hi)
-    sc = _phi(a, (h2 - a) / ramp, h2, ramp, ell) / segs
-    uniform = ell <= segs * a
+    law = spacing_law(a, ramp, hs, False, n, ell)
     p = env_path[e]
     first = path_first[p]
     count = path_count[p]
@@ -374,13 +341,7 @@ def lay_rods_kernel(
     x_next = wp.vec3d()
     for jj in range(n):
         j = n - 1 - jj  # from the clamp towards the tip
-        u = _F64(ell)
-        if j < n - 1:
-            if uniform:
-                u = ell * (_F64(float(j)) / segs)
-            else:
-                u = wp.min(_phi_inv(a * sc, (h2 - a) * sc / ramp, h2 * sc, ramp,
-                                    _F64(float(j))), ell)
+        u = material_coordinate_d(law, j, n, ell)
         x = _along(first, count, path_arc, path_pts, wp.clamp(ell - u, _F64(0.0), length))
         positions[vb + j] = wp.vec3(float(x[0]), float(x[1]), float(x[2]))
         velocities[vb + j] = wp.vec3(0.0, 0.0, 0.0)

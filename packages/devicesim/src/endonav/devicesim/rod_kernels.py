@@ -139,64 +139,103 @@ def stiffness_scale(dev: Devices, d: int, u: float):
 
 
 @wp.func
-def spacing_phi(a: float, b: float, ramp: float, h_shaft: float, u: float):
-    """Phi(u) = int_0^u du / h(u), h = a + b u up to the ramp's end, h_shaft after."""
-    if b <= 1.0e-9:
-        return u / a
-    if u <= ramp:
-        return wp.log(1.0 + b * u / a) / b
-    return wp.log(1.0 + b * ramp / a) / b + (u - ramp) / h_shaft
+def log1p_d(x: wp.float64):
+    """log(1 + x) without the cancellation of 1 + x for small x."""
+    if wp.abs(x) < wp.float64(1.0e-4):
+        return x * (wp.float64(1.0) - x * (wp.float64(0.5) - x / wp.float64(3.0)))
+    return wp.log(wp.float64(1.0) + x)
 
 
 @wp.func
-def spacing_phi_inverse(a: float, b: float, ramp: float, h_shaft: float, phi: float):
-    if b <= 1.0e-9:
+def expm1_d(x: wp.float64):
+    """exp(x) - 1 without the cancellation for small x."""
+    if wp.abs(x) < wp.float64(1.0e-4):
+        return x * (wp.float64(1.0) + x * (wp.float64(0.5) + x / wp.float64(6.0)))
+    return wp.exp(x) - wp.float64(1.0)
+
+
+# The vertex distribution is computed in float64 with log1p / expm1: just past the length at
+# which it stops being uniform the ramp's slope b is tiny, and log(1 + b u / a) / b in float32
+# lost every digit (the catheter's vertices at 79.5 mm came out at 0, 0, 0, 3, 3, 3 mm; the
+# zero-length tip segment's zero mass made the next prediction non-finite).
+@wp.func
+def spacing_phi(a: wp.float64, b: wp.float64, ramp: wp.float64, h_shaft: wp.float64,
+                u: wp.float64):
+    """Phi(u) = int_0^u du / h(u), h = a + b u up to the ramp's end, h_shaft after."""
+    if b <= wp.float64(1.0e-12):
+        return u / a
+    if u <= ramp:
+        return log1p_d(b * u / a) / b
+    return log1p_d(b * ramp / a) / b + (u - ramp) / h_shaft
+
+
+@wp.func
+def spacing_phi_inverse(a: wp.float64, b: wp.float64, ramp: wp.float64, h_shaft: wp.float64,
+                        phi: wp.float64):
+    if b <= wp.float64(1.0e-12):
         return phi * a
-    phi_ramp = wp.log(1.0 + b * ramp / a) / b
+    phi_ramp = log1p_d(b * ramp / a) / b
     if phi <= phi_ramp:
-        return a * (wp.exp(b * phi) - 1.0) / b
+        return a * expm1_d(b * phi) / b
     return ramp + (phi - phi_ramp) * h_shaft
 
 
 @wp.func
-def spacing_for(dev: Devices, d: int, n: int, inserted: float):
-    """Spacing law (h_tip, slope, ramp, h_shaft) placing n vertices on the inserted length.
+def spacing_law(a: wp.float64, ramp: wp.float64, hs: wp.float64, uniform: bool, n: int,
+                ell: wp.float64):
+    """Spacing law (h_tip, slope, ramp, h_shaft) placing n vertices on the inserted length
+    ``ell`` for a device of tip spacing ``a``, ramp length and shaft spacing ``hs``.
 
     The spacing grows linearly from h_tip at the tip to h_shaft at ramp_length, then stays.
     A long insertion scales every spacing up by the same factor; a short one lowers h_shaft
-    first (bisection), and only when even a uniform h_tip is too coarse does it go uniform."""
-    a = dev.h_tip[d]
-    ramp = dev.ramp_length[d]
-    hs = dev.h_shaft[d]
-    segs = float(n - 1)
-    if dev.uniform_spacing[d] != 0 or inserted <= segs * a:
-        h = inserted / segs
-        return wp.vec4(h, 0.0, ramp, h)
-    phi = spacing_phi(a, (hs - a) / ramp, ramp, hs, inserted)
+    first (bisection), and only when even a uniform h_tip is too coarse (or ``uniform``) does it
+    go uniform. The NumPy reference is env.material_coordinates."""
+    segs = wp.float64(float(n - 1))
+    zero = wp.float64(0.0)
+    if uniform or ell <= segs * a:
+        h = ell / segs
+        return wp.vec4d(h, zero, ramp, h)
+    phi = spacing_phi(a, (hs - a) / ramp, ramp, hs, ell)
     if phi >= segs:
         sc = phi / segs
-        return wp.vec4(a * sc, (hs - a) * sc / ramp, ramp, hs * sc)
+        return wp.vec4d(a * sc, (hs - a) * sc / ramp, ramp, hs * sc)
     lo = a
     hi = hs
-    for _it in range(40):
-        mid = 0.5 * (lo + hi)
-        if spacing_phi(a, (mid - a) / ramp, ramp, mid, inserted) > segs:
+    for _it in range(50):
+        mid = wp.float64(0.5) * (lo + hi)
+        if spacing_phi(a, (mid - a) / ramp, ramp, mid, ell) > segs:
             lo = mid
         else:
             hi = mid
-    hs2 = 0.5 * (lo + hi)
+    hs2 = wp.float64(0.5) * (lo + hi)
     # exact fit of the last little mismatch by a uniform scale
-    sc = spacing_phi(a, (hs2 - a) / ramp, ramp, hs2, inserted) / segs
-    return wp.vec4(a * sc, (hs2 - a) * sc / ramp, ramp, hs2 * sc)
+    sc = spacing_phi(a, (hs2 - a) / ramp, ramp, hs2, ell) / segs
+    return wp.vec4d(a * sc, (hs2 - a) * sc / ramp, ramp, hs2 * sc)
 
 
 @wp.func
-def material_coordinate(law: wp.vec4, i: int, n: int, inserted: float):
+def spacing_for(dev: Devices, d: int, n: int, inserted: float):
+    """spacing_law of device d of the catalogue at inserted length ``inserted``."""
+    return spacing_law(wp.float64(dev.h_tip[d]), wp.float64(dev.ramp_length[d]),
+                       wp.float64(dev.h_shaft[d]), dev.uniform_spacing[d] != 0, n,
+                       wp.float64(inserted))
+
+
+@wp.func
+def material_coordinate_d(law: wp.vec4d, i: int, n: int, ell: wp.float64):
+    """Material coordinate (mm from the tip, float64) of vertex i of n under a spacing law."""
+    if i >= n - 1:
+        return ell
+    u = spacing_phi_inverse(law[0], law[1], law[2], law[3], wp.float64(float(i)))
+    return wp.min(u, ell)
+
+
+@wp.func
+def material_coordinate(law: wp.vec4d, i: int, n: int, inserted: float):
     """Material coordinate (mm from the tip) of vertex i of n under a spacing law."""
     if i >= n - 1:
         return inserted
-    phi = float(i)
-    return wp.min(spacing_phi_inverse(law[0], law[1], law[2], law[3], phi), inserted)
+    return wp.min(float(material_coordinate_d(law, i, n, wp.float64(inserted))), inserted)
 
 
 @wp.func

@@ -9,7 +9,10 @@ that path and the catheter 10 mm behind it; ``reset="straight"`` lays them strai
 access axis. Reported: faults (environments flagged non-finite or blown up; a faulted
 environment is reset and counted; ``nonfinite_faults`` of them had non-finite positions), the
 worst penetration of any vertex beyond the device's own radius (brute-force NumPy distance
-every ``check_every`` steps), the inserted-length range visited, the wall time per step.
+every ``check_every`` steps), the same for ``segment_samples`` evenly spaced points inside every
+segment (``max_segment_penetration_mm``: a chord between two contained vertices can still cut a
+bend; the wire's segments with both ends carried inside the catheter apart, as
+``max_carried_segment_penetration_mm``), the inserted-length range visited, the wall time per step.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ def random_start(tree, rng, n_devices, min_path=60.0):
 
 def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu", seed=0,
          hold=5, check_every=1, initial=(40.0, 30.0), config=None, max_inserted=None,
-         friction=0.1, reset="path", log=print):
+         friction=0.1, reset="path", segment_samples=3, log=print):
     from endonav.devicesim import (
         GUIDEWIRE_0035,
         MP_CATHETER_0441,
@@ -98,6 +101,12 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
     nonfinite = 0
     worst = 0.0
     worst_where = None
+    seg_worst = {"free": (0.0, None), "carried": (0.0, None)}  # (mm, where)
+    # interior sample points of every segment (not across two devices' slices)
+    frac = np.arange(1, segment_samples + 1) / (segment_samples + 1.0)
+    seg_a = np.concatenate([np.arange(model.device_slice(d).start,
+                                      model.device_slice(d).stop - 1) for d in range(nd)])
+    seg_dev = np.concatenate([np.full(dv.n_vertices - 1, d) for d, dv in enumerate(devs)])
     lo_len, hi_len = np.inf, 0.0
     t0 = time.perf_counter()
     for step in range(steps):
@@ -149,6 +158,28 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                                    # a wire vertex carried inside the catheter (on its axis)
                                    "carried": bool(solver._slaved.numpy().reshape(ne, -1)[e, k]),
                                    "inserted": ins.reshape(ne, nd)[e].tolist()}
+                if segment_samples:
+                    a, b = x[e, seg_a], x[e, seg_a + 1]
+                    pts = a[:, None] + frac[None, :, None] * (b - a)[:, None]
+                    r = np.array([dv.radius for dv in devs])[seg_dev]
+                    pen = (tubes[env_vasc[e]].signed_distance(pts.reshape(-1, 3)).reshape(
+                        len(seg_a), -1) + r[:, None]).max(axis=1)
+                    slaved = solver._slaved.numpy().reshape(ne, -1)[e]
+                    # a wire segment with both ends carried on the catheter's axis: its chord
+                    # crosses the catheter's bends inside it (the wire there is the catheter's
+                    # shape, one combined rod), so it is reported apart
+                    carried = (slaved[seg_a] != 0) & (slaved[seg_a + 1] != 0)
+                    for key, sel in (("free", ~carried), ("carried", carried)):
+                        if not sel.any():
+                            continue
+                        k = int(np.flatnonzero(sel)[np.argmax(pen[sel])])
+                        if pen[k] > seg_worst[key][0]:
+                            d = int(seg_dev[k])
+                            seg_worst[key] = (float(pen[k]), {
+                                "step": step, "env": e, "device": devs[d].name,
+                                "segment": int(seg_a[k] - model.device_slice(d).start),
+                                "length_mm": float(np.linalg.norm(b[k] - a[k])),
+                                "inserted": ins.reshape(ne, nd)[e].tolist()})
     elapsed = time.perf_counter() - t0
     per_patient = {names[v]: sum(env_vasc[e] == v for e in fault_log) for v in ids}
     return {"steps": steps, "envs": ne, "patients": names, "reset": reset,
@@ -156,5 +187,10 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
             "devices": devices, "config": repr(solver.config), "faults": faults,
             "nonfinite_faults": nonfinite,
             "max_penetration_mm": worst,
-            "worst": worst_where, "inserted_range_mm": [float(lo_len), float(hi_len)],
+            "worst": worst_where,
+            "max_segment_penetration_mm": seg_worst["free"][0],
+            "worst_segment": seg_worst["free"][1],
+            "max_carried_segment_penetration_mm": seg_worst["carried"][0],
+            "worst_carried_segment": seg_worst["carried"][1],
+            "inserted_range_mm": [float(lo_len), float(hi_len)],
             "seconds_per_control_step": elapsed / steps}

@@ -11,7 +11,8 @@ Per substep (each line one kernel launch over all environments):
                            or twisted_sweep + twisted_back, then apply_updates)
        find_contacts       planes for points that came near the wall during the solve
        contain_vertices    vessel wall + Coulomb friction
-       contain_midpoints   (even, odd) segments may not cut the wall either
+       contain_midpoints   (even, odd) segments may not cut the wall either (their
+                           midpoints, more points on long segments: chord_points)
        (with a coaxial pair: solve_rods for the catheter, carry_inner, solve_rods for
        the wire's free part)
        carry_inner         the wire inside the catheter rides on its centreline (one
@@ -109,6 +110,13 @@ class SolverConfig:
     # power of two from 32 to 256 that still gives every multiprocessor of the GPU a block
     # (Warp's default of 256 put 16,384 rods on 64 of an H100's 132 SMs, 4096 on 16)
     rod_block_dim: int = 0
+    # the points of each segment kept inside the wall besides its ends: the midpoint, and on
+    # a segment longer than twice chord_spacing (mm) 3, 7, ... evenly spaced ones, at most
+    # chord_points (1, 3, 7 or 15). The shafts' segments are 5-8 mm long once 600-850 mm are
+    # inserted, and a chord held at its ends and midpoint still cut a bend or a carina by up
+    # to 1.8 mm between them (eighth session, README Soak); 1: the midpoint only
+    chord_points: int = 3
+    chord_spacing: float = 2.0
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
@@ -122,6 +130,12 @@ class SolverConfig:
         if not (self.rod_block_dim == 0 or 32 <= self.rod_block_dim <= 1024):
             raise ValueError(f"SolverConfig: rod_block_dim = {self.rod_block_dim} must be 0 "
                              "(auto) or 32..1024")
+        if self.chord_points not in (1, 3, 7, 15):
+            raise ValueError(f"SolverConfig: chord_points = {self.chord_points} must be 1, 3, 7 "
+                             "or 15 (the midpoint and 2^k - 1 evenly spaced points)")
+        if not (math.isfinite(float(self.chord_spacing)) and self.chord_spacing > 0):
+            raise ValueError(f"SolverConfig: chord_spacing = {self.chord_spacing!r} must be a "
+                             "positive length in mm")
         for key in ("pcr_max_envs", "blocks_max_envs"):
             if int(getattr(self, key)) < 0:
                 raise ValueError(f"SolverConfig: {key} must be >= 0")
@@ -213,7 +227,8 @@ class SolverCosseratDirect:
             self._y = wp.zeros(ns, dtype=wp.spatial_vectord)
             self._contact_normal = wp.zeros(nv, dtype=wp.vec3)
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
-            self._segment_plane = wp.zeros(nv, dtype=wp.vec4)
+            # chord_points planes per segment (find_contacts)
+            self._segment_plane = wp.zeros(nv * self.config.chord_points, dtype=wp.vec4)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
         self._rods = None  # (arrays, RodArrays) of the last solve (_rod_arrays)
         cfg = self.config
@@ -335,7 +350,8 @@ class SolverCosseratDirect:
         if walled:
             launch(ck.find_contacts, n_vert, device=dev, inputs=[
                 m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
-                self._segment_plane, self._contact_normal, 0, self._moved, self._slaved])
+                self._segment_plane, self._contact_normal, 0, self._moved, self._slaved,
+                s.material_coords, self.config.chord_points, self.config.chord_spacing])
         phases = (0,) if m.coaxial is None else (1, 2)
         for _ in range(self.config.iterations):
             for phase in phases:
@@ -363,14 +379,16 @@ class SolverCosseratDirect:
         n_vert, dev = m.n_envs * m.vertices_per_env, m.device
         launch(ck.find_contacts, n_vert, device=dev, inputs=[
             m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
-            self._segment_plane, self._contact_normal, refresh, self._moved, self._slaved])
+            self._segment_plane, self._contact_normal, refresh, self._moved, self._slaved,
+            s.material_coords, self.config.chord_points, self.config.chord_spacing])
         launch(ck.contain_vertices, n_vert, device=dev, inputs=[
             m.layout, m.dev, s.fault, m.friction, self._vertex_plane, self._x_prev,
             s.positions, self._contact_normal])
         for parity in (0, 1):
             launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                 m.layout, m.dev, s.fault, parity, self._segment_plane, s.positions,
-                self._contact_normal])
+                self._contact_normal, s.material_coords, self.config.chord_points,
+                self.config.chord_spacing])
 
     def _solve_rods(self, s: State, p, phase: int, launch) -> None:
         """One XPBD iteration of every rod of ``phase``: the Thomas kernel, the PCR chain, or
