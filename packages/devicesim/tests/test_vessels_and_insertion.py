@@ -382,13 +382,15 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
     round the bend tube (100 substeps, 5 control steps), every solver starts each substep from
     the same state and ends it within float32 round-off (positions ~100 mm: 1 ulp = 7.6e-6
     mm), with the same contacts and no fault. Blocks and twisted: 1 ulp in positions and
-    quaternions (bounds 2e-5 mm, 1e-6). PCR: "soft_hold", the wire held at the wall like the
-    catheter (0.9), and "damped", max_step 0.02 mm (it binds: the rods end 1.6 mm from where
-    they do without), measured 1.5e-5 mm / 7.8e-6 (bounds 1e-4, 1e-4); "defaults", the wire's
-    stiff hold (0.999), where PCR's eliminations lose more digits: 4.7e-4 mm / 5.9e-3 (bounds
-    1e-3, 1e-2). (Compared after 5 whole steps instead, the trajectories part by up to 0.24 mm
-    from PCR's round-off: a segment-length limit or a damped step that binds in one and not
-    the other turns a 1e-4 mm difference into 0.1 mm in a substep.)"""
+    quaternions (bounds 2e-5 mm, 1e-6), the same contact flags. PCR: "soft_hold", the wire
+    held at the wall like the catheter (0.9), and "damped", max_step 0.02 mm (it binds: the
+    rods end 1.6 mm from where they do without), measured 1.5e-5 mm / 7.8e-6 (bounds 1e-4,
+    1e-4), the same contacts; "defaults", the wire's stiff hold (0.999), where PCR's
+    eliminations lose more digits: 7.2e-4 mm / 6.3e-3 (bounds 1e-3, 1e-2) and one vertex of
+    560 on the other side of the 0.02 mm contact skin in one substep (bound 1). (Compared
+    after 5 whole steps instead, the trajectories part by up to 0.24 mm from PCR's round-off: a
+    segment-length limit or a damped step that binds in one and not the other turns a 1e-4 mm
+    difference into 0.1 mm in a substep.)"""
     kw = {"soft_hold": {"inner_contact_filter": None, "max_step": 0.0}, "defaults": {},
           "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
     sims = {mode: pair_in_bend(SolverConfig(rod_solver=mode, **kw))
@@ -397,7 +399,7 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
         assert sim[3].rod_solver == mode
     model, state, control, solver = sims["thomas"]
     p = solver.params((1.0 / 7.5) / solver.config.substeps)
-    worst = {mode: [0.0, 0.0] for mode in sims}
+    worst = {mode: [0.0, 0.0, 0] for mode in sims}  # |dx|, |dq|, contact flags that differ
     for _ in range(5 * solver.config.substeps):
         start = {f: getattr(state, f).numpy().copy() for f in STATE_FIELDS}
         solver._substep(state, control, p, wp.launch)
@@ -412,12 +414,14 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
             worst[mode][0] = max(worst[mode][0], np.abs(st.positions.numpy() - x0).max())
             worst[mode][1] = max(worst[mode][1], np.abs(st.orientations.numpy() - q0).max())
             assert not st.fault.numpy().any(), mode
-            assert np.array_equal(
-                np.linalg.norm(sol._contact_normal.numpy(), axis=1) > 0.5, c0), mode
+            flips = np.sum((np.linalg.norm(sol._contact_normal.numpy(), axis=1) > 0.5) != c0)
+            worst[mode][2] = max(worst[mode][2], int(flips))
     for mode in ("blocks", "twisted"):
         assert worst[mode][0] < 2e-5 and worst[mode][1] < 1e-6, (mode, worst[mode])
-    bound = (1e-3, 1e-2) if case == "defaults" else (1e-4, 1e-4)
+        assert worst[mode][2] == 0, mode
+    bound = (1e-3, 1e-2, 1) if case == "defaults" else (1e-4, 1e-4, 0)
     assert worst["pcr"][0] < bound[0] and worst["pcr"][1] < bound[1], worst["pcr"]
+    assert worst["pcr"][2] <= bound[2], worst["pcr"]
     if case == "damped":
         x_damped = state.positions.numpy()
         model, state, control, solver = pair_in_bend(SolverConfig(**{**kw, "max_step": 0.0}))
@@ -568,7 +572,7 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
     for parity in (0, 1):
         wp.launch(ck.contain_midpoints, 3, inputs=[
             model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
-            normal, state.material_coords, 3, spacing])
+            normal, state.material_coords, 3, spacing, wp.zeros(3, dtype=wp.vec4)])
     out = pos.numpy()
     s = (1 - t0) ** 2 + t0 ** 2
     t1 = m / (m + 1)
@@ -579,6 +583,21 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
     assert np.array_equal(out[2], x0[2])  # pinned
     # the touching points' normals go to both ends (segment 1, launched second, last)
     assert np.array_equal(normal.numpy(), [[0, 1, 0], [0, 0, 1], [0, 0, 1]])
+    # with a vertex plane on vertex 0 (x <= x0 - 0.1) and one on vertex 1 (y >= -0.05: the
+    # chord projection pushes it to y = -0.3 t / s), each is put back on its plane afterwards
+    vplanes = np.zeros((3, 4), np.float32)
+    vplanes[0] = (1.0, 0.0, 0.0, x0[0, 0] - 0.1)
+    vplanes[1] = (0.0, -1.0, 0.0, 0.05)
+    pos = wp.array(x0, dtype=wp.vec3)
+    normal = wp.zeros(3, dtype=wp.vec3)
+    for parity in (0, 1):
+        wp.launch(ck.contain_midpoints, 3, inputs=[
+            model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
+            normal, state.material_coords, 3, spacing, wp.array(vplanes, dtype=wp.vec4)])
+    out = pos.numpy()
+    assert out[0, 0] == pytest.approx(x0[0, 0] - 0.1, abs=1e-5)
+    assert out[1, 1] == pytest.approx(-0.05, abs=1e-5)
+    assert np.array_equal(normal.numpy()[1], [0, -1, 0])
 
 
 def test_long_segments_keep_their_chord_points_in_a_tight_bend():

@@ -174,6 +174,7 @@ def find_contacts(
     n = dev.n_vertices[d]
     radius = dev.radius[d]
     p = x_start[tid]
+    clear_a = float(-1.0e30)  # clearance of the segment's end a (unknown where carried)
     if i < n - 1:
         if slaved[tid] != 0:
             vertex_plane[tid] = wp.vec4(0.0)
@@ -184,24 +185,32 @@ def find_contacts(
                 return
         else:
             hit = wall_distance(walls, g, p, radius)
+            clear_a = -(hit[3] + radius)
             if hit[3] + radius > -CONTACT_RANGE:
                 vertex_plane[tid] = plane_for(hit, p, radius, vertex_plane[tid],
                                               has_vertex_plane)
                 if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: new plane
                     contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
         b = x_start[tid + 1]
+        seg = wp.length(b - p)
         m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
-        # the midpoint first (point m / 2); the others lie within half the segment of it, so
-        # a midpoint deeper inside than that plus CONTACT_RANGE spares their queries
+        # the midpoint first (point m / 2), then the others, each only if the clearances of
+        # the midpoint and of end a, less its distance from them (x 1.1: the tube distance is
+        # about 1-Lipschitz), do not already put it CONTACT_RANGE inside
+        clear_mid = float(0.0)
         for k in range(m):
             j = (k + m / 2) % m
-            q = p + (float(j + 1) / float(m + 1)) * (b - p)
+            t = float(j + 1) / float(m + 1)
+            if k > 0 and (clear_mid - 1.1 * wp.abs(t - 0.5) * seg > CONTACT_RANGE
+                          or clear_a - 1.1 * t * seg > CONTACT_RANGE):
+                continue
+            q = p + t * (b - p)
             hit = wall_distance(walls, g, q, radius)
+            if k == 0:
+                clear_mid = -(hit[3] + radius)
             if hit[3] + radius > -CONTACT_RANGE:
                 segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
                                                   has_plane(segment_plane[sp + j]))
-            elif k == 0 and hit[3] + radius < -CONTACT_RANGE - 0.5 * wp.length(b - p):
-                break
 
 
 @wp.func
@@ -291,6 +300,7 @@ def contain_midpoints(
     u: wp.array(dtype=float),
     chord_points: int,
     chord_spacing: float,
+    vertex_plane: wp.array(dtype=wp.vec4),
 ):
     """Keep the chord points of every segment inside too (its midpoint, more on a long
     segment: find_contacts), so no segment cuts a bend or a carina. A point at t along the
@@ -298,7 +308,11 @@ def contain_midpoints(
     s along the normal, s = (1 - t)^2 + t^2 (the point then moves by depth: equal masses), or
     only the distal end, by depth / (1 - t), where the proximal one is pinned; the points of one
     segment in turn. Launched twice (even, odd segments) so that no two threads move the same
-    vertex."""
+    vertex. The chord projections move vertices along the chord point's normal, which pushed a
+    shaft vertex 1.2 mm out through its own wall in the soak, so each vertex is then put back
+    behind its own plane (projection only: contain_vertices applied the friction) by the last
+    thread that moves it: the odd segment's thread for both its ends, segment 0's for the
+    tip."""
     tid = wp.tid()
     e, d, i = vertex_owner(layout, dev, tid)
     if fault[e] != 0:
@@ -325,6 +339,26 @@ def contain_midpoints(
                     s = (1.0 - t) * (1.0 - t) + t * t
                     x[tid] = a - (depth * (1.0 - t) / s) * nrm
                     x[tid + 1] = b - (depth * t / s) * nrm
+    if parity == 1:
+        behind_plane(tid, vertex_plane, x, contact_normal)
+        behind_plane(tid + 1, vertex_plane, x, contact_normal)
+    elif i == 0:
+        behind_plane(tid, vertex_plane, x, contact_normal)
+
+
+@wp.func
+def behind_plane(v: int, vertex_plane: wp.array(dtype=wp.vec4), x: wp.array(dtype=wp.vec3),
+                 contact_normal: wp.array(dtype=wp.vec3)):
+    """Vertex v back on the inner side of its own contact plane (if it has one), its normal
+    recorded when it touches."""
+    pl = vertex_plane[v]
+    nrm = wp.vec3(pl[0], pl[1], pl[2])
+    if wp.length_sq(nrm) > 0.5:
+        depth = wp.dot(nrm, x[v]) - pl[3]
+        if depth > -CONTACT_SKIN:
+            contact_normal[v] = nrm
+        if depth > 0.0:
+            x[v] = x[v] - depth * nrm
 
 
 @wp.func

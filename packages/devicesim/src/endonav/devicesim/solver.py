@@ -12,7 +12,8 @@ Per substep (each line one kernel launch over all environments):
        find_contacts       planes for points that came near the wall during the solve
        contain_vertices    vessel wall + Coulomb friction
        contain_midpoints   (even, odd) segments may not cut the wall either (their
-                           midpoints, more points on long segments: chord_points)
+                           midpoints, more points on long segments: chord_points),
+                           then each vertex they moved back behind its own plane
        (with a coaxial pair: solve_rods for the catheter, carry_inner, solve_rods for
        the wire's free part)
        carry_inner         the wire inside the catheter rides on its centreline (one
@@ -384,11 +385,11 @@ class SolverCosseratDirect:
         launch(ck.contain_vertices, n_vert, device=dev, inputs=[
             m.layout, m.dev, s.fault, m.friction, self._vertex_plane, self._x_prev,
             s.positions, self._contact_normal])
-        for parity in (0, 1):
+        for parity in (0, 1):  # then the vertices they moved back behind their own planes
             launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                 m.layout, m.dev, s.fault, parity, self._segment_plane, s.positions,
                 self._contact_normal, s.material_coords, self.config.chord_points,
-                self.config.chord_spacing])
+                self.config.chord_spacing, self._vertex_plane])
 
     def _solve_rods(self, s: State, p, phase: int, launch) -> None:
         """One XPBD iteration of every rod of ``phase``: the Thomas kernel, the PCR chain, or
