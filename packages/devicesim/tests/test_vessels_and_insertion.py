@@ -604,7 +604,7 @@ def test_long_segments_keep_their_chord_points_in_a_tight_bend():
     """A straight-tipped wire of 15 vertices spread evenly over its inserted length (segments
     up to 10.6 mm) pushed 20 -> 148 mm through a 90 degree bend of 6 mm centreline radius in a
     1.5 mm tube: with the midpoint alone contained (``chord_points`` 1) the chords between the
-    contained points cut the inner wall by more than 0.4 mm (measured 0.55); with 3 points per
+    contained points cut the inner wall by more than 0.4 mm (measured 0.51); with 3 points per
     long segment (the default) no point along any segment (15 per segment checked) is more
     than 0.2 mm beyond the wall (measured 0.14)."""
     from dataclasses import replace
