@@ -147,6 +147,7 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
         lo_len, hi_len = min(lo_len, ins.min()), max(hi_len, ins.max())
         if step % check_every == 0:
             x = state.positions.numpy().reshape(ne, model.vertices_per_env, 3)
+            slaved_all = solver._slaved.numpy().reshape(ne, -1)  # wire vertices carried
             for e in range(ne):
                 pen = tubes[env_vasc[e]].signed_distance(x[e, :radius.size]) + radius
                 k = int(np.argmax(pen))
@@ -156,7 +157,7 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                                             side="right"))
                     worst_where = {"step": step, "env": e, "vertex": k, "device": devs[d].name,
                                    # a wire vertex carried inside the catheter (on its axis)
-                                   "carried": bool(solver._slaved.numpy().reshape(ne, -1)[e, k]),
+                                   "carried": bool(slaved_all[e, k]),
                                    "inserted": ins.reshape(ne, nd)[e].tolist()}
                 if segment_samples:
                     a, b = x[e, seg_a], x[e, seg_a + 1]
@@ -164,7 +165,7 @@ def soak(trees, steps, envs_per_patient=2, devices="wire+catheter", device="cpu"
                     r = np.array([dv.radius for dv in devs])[seg_dev]
                     pen = (tubes[env_vasc[e]].signed_distance(pts.reshape(-1, 3)).reshape(
                         len(seg_a), -1) + r[:, None]).max(axis=1)
-                    slaved = solver._slaved.numpy().reshape(ne, -1)[e]
+                    slaved = slaved_all[e]
                     # a wire segment with both ends carried on the catheter's axis: its chord
                     # crosses the catheter's bends inside it (the wire there is the catheter's
                     # shape, one combined rod), so it is reported apart
