@@ -13,7 +13,8 @@ all substeps (SolverConfig defaults unless given), rod solves and contacts; on a
 whole step is one CUDA graph. Reported: control steps per second summed over environments,
 GPU memory per environment, the fraction of environments flagged faulty at the end (a faulty
 environment is frozen and costs less, so a high fraction flatters the number), and with
---kernels the time per kernel (Warp's CUDA timing, one step).
+--kernels the time per kernel (Warp's CUDA timing of one step on a GPU; on the CPU the
+recorded launches of a step replayed one by one under a clock, mean of 10 steps).
 """
 
 from __future__ import annotations
@@ -98,6 +99,22 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
     return model, solver, state, control
 
 
+def cpu_kernel_times(solver, state, control, steps: int = 10) -> dict:
+    """Milliseconds per control step of each kernel on the CPU (where Warp launches run in the
+    calling thread): the solver's recorded launches of a step replayed one by one under a
+    clock, in their order, ``steps`` times, summed by kernel and averaged."""
+    solver.step(state, state, control)  # records the launches for these State and Control
+    _, _, _, cmds, last = solver._recorded
+    per: dict = {}
+    for _ in range(steps):
+        for cmd in [c for _ in range(solver.config.substeps) for c in cmds] + last:
+            t = time.perf_counter()
+            cmd.launch()
+            key = cmd.kernel.key
+            per[key] = per.get(key, 0.0) + (time.perf_counter() - t) * 1e3 / steps
+    return dict(sorted(per.items(), key=lambda kv: -kv[1]))
+
+
 def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels, pool=64,
         rod_solver="auto", length_passes=None, redraw=0, overrides=()):
     dev = wp.get_device(device)
@@ -144,7 +161,9 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
     }
     if dev.is_cuda and wp.is_mempool_enabled(dev):
         row["gpu_bytes_per_env"] = (wp.get_mempool_used_mem_current(dev) - free0) / n_envs
-    if kernels:
+    if kernels and not dev.is_cuda:
+        row["kernel_ms_per_step"] = cpu_kernel_times(solver, state, control)
+    elif kernels:
         with wp.ScopedTimer("step", synchronize=True, print=False, cuda_filter=wp.TIMING_KERNEL)\
                 as timer:
             solver.step(state, state, control)
