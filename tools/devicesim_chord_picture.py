@@ -1,13 +1,14 @@
-"""Picture of the chord-point containment (devicesim, SolverConfig.chord_points).
+"""Picture of the chord-point containment (devicesim, SolverConfig.chord_points, crease_points).
 
     python tools/devicesim_chord_picture.py [--out docs/devicesim/chord_points_bend.png]
 
 The geometry of ``test_long_segments_keep_their_chord_points_in_a_tight_bend``: a straight-tipped
 wire of 15 vertices spread evenly over its inserted length (segments up to 10.6 mm) pushed 20 ->
-148 mm through a 90 degree bend of 6 mm centreline radius in a 1.5 mm tube. Left: only the
-segment midpoints kept inside (``chord_points=1``); right: the default 3 points on segments over
-4 mm. Each panel shows the step at which a point along a segment (15 per segment checked) was
-farthest beyond the wall, and that point.
+148 mm through a 90 degree bend of 6 mm centreline radius in a 1.5 mm tube. Panels, left to
+right: only the segment midpoints kept inside (``chord_points=1``, no crease points); 3 points on
+segments over 4 mm (``chord_points=3``); the midpoint and each segment's crease point
+(``crease_points``); both (the defaults). Each panel shows the step at which a point along a
+segment (15 per segment checked) was farthest beyond the wall, and that point.
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ def bend_polyline():
     return np.array(pts)
 
 
-def worst_step(tube, chord_points, steps=24):
+def worst_step(tube, chord_points, crease, steps=24):
     """(worst penetration mm, vertices at that step, the worst point) over a 40 mm/s push."""
     dv = replace(GUIDEWIRE_0035, name="coarse", n_vertices=15, tip_arcs=())
     b = ModelBuilder([dv], initial_inserted=[20.0], uniform_spacing=True, friction=0.1)
@@ -50,7 +51,8 @@ def worst_step(tube, chord_points, steps=24):
     model = b.finalize("cpu")
     state, control = model.state(), model.control()
     control.translation_speed.assign(np.full(1, 40.0, np.float32))
-    solver = SolverCosseratDirect(model, SolverConfig(chord_points=chord_points))
+    solver = SolverCosseratDirect(model, SolverConfig(chord_points=chord_points,
+                                                               crease_points=crease))
     frac = np.linspace(0.0, 1.0, 17)[1:-1]
     worst = (-np.inf, None, None)
     for _ in range(steps):
@@ -70,10 +72,11 @@ def main(argv=None):
     wp.config.quiet = True
     pts = bend_polyline()
     tube = TubeSet.from_polyline(pts, np.full(len(pts), RADIUS))
-    fig, axes = plt.subplots(1, 2, figsize=(10, 5))
+    fig, axes = plt.subplots(1, 4, figsize=(18, 5))
     arc = np.linspace(0.0, np.pi / 2, 100)
-    for ax, chord_points in zip(axes, (1, 3), strict=True):
-        pen, x, point = worst_step(tube, chord_points)
+    cases = ((1, False), (3, False), (1, True), (3, True))
+    for ax, (chord_points, crease) in zip(axes, cases, strict=True):
+        pen, x, point = worst_step(tube, chord_points, crease)
         for r in (BEND - RADIUS, BEND + RADIUS):  # the tube's walls in the bend's plane
             ax.plot(40.0 + r * np.sin(arc), BEND - r * np.cos(arc), "k-", lw=1)
         for y in (-RADIUS, RADIUS):
@@ -87,7 +90,7 @@ def main(argv=None):
         ax.set_aspect("equal")
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
-        ax.set_title(f"chord_points={chord_points}")
+        ax.set_title(f"chord_points={chord_points}, crease_points={crease}")
         ax.legend(fontsize=8, loc="upper left")
     fig.suptitle("15-vertex wire pushed through a 6 mm bend (1.5 mm tube): the worst step")
     fig.savefig(args.out, dpi=90)

@@ -10,6 +10,9 @@ import pytest
 from endonav.devicesim.soak import load_trees, soak
 
 TOLERANCE_MM = 0.2  # vertex beyond its device radius, brute-force distance (measured 0.086)
+# a point along a segment (3 per segment; not the wire's segments carried inside the catheter,
+# whose chords cross the catheter's own bends), with the crease points (ninth session)
+SEGMENT_TOLERANCE_MM = 0.35  # 12-seed soak (sim_soak.py): 0.31 at worst
 
 
 @pytest.fixture(scope="module")
@@ -28,11 +31,14 @@ def test_random_soak_stays_in_the_lumen_and_finite(trees, devices, steps, max_fa
     assert res["envs"] * steps >= 900
     assert res["nonfinite_faults"] == 0, lines
     assert res["max_penetration_mm"] < TOLERANCE_MM, res["worst"]
+    assert res["max_segment_penetration_mm"] < SEGMENT_TOLERANCE_MM, res["worst_segment"]
     if res["worst"] is not None:  # some vertex touched the wall: where
         assert res["worst"]["device"] in {"guidewire_0035", "mp_catheter_0441"}
         assert res["worst"]["carried"] in (False, devices == "wire+catheter")
     print(devices, "faults", res["faults"], "of", res["envs"] * steps, "worst mm",
-          round(res["max_penetration_mm"], 4), "s/step", round(res["seconds_per_control_step"], 4))
+          round(res["max_penetration_mm"], 4), "segment",
+          round(res["max_segment_penetration_mm"], 4), "s/step",
+          round(res["seconds_per_control_step"], 4))
     assert res["faults"] <= max_faults, lines
     lo, hi = res["inserted_range_mm"]
     assert np.isfinite(lo) and hi - lo > 100.0  # the soak did travel

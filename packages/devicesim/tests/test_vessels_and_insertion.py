@@ -1,5 +1,7 @@
 """Insertion through the access point, containment in the tube union, batching and faults."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import warp as wp
@@ -200,6 +202,11 @@ def test_bad_input_gets_one_clear_error():
         SolverConfig.from_overrides(["beta=1"])
     with pytest.raises(ValueError, match="substeps = '2.5' is not a int"):
         SolverConfig.from_overrides(["substeps=2.5"])
+    # a flag reads 0 / 1 / false / true (bool("0") would be True)
+    assert not SolverConfig.from_overrides(["crease_points=0"]).crease_points
+    assert SolverConfig.from_overrides(["crease_points=True"]).crease_points
+    with pytest.raises(ValueError, match="crease_points = 'off' is not a bool"):
+        SolverConfig.from_overrides(["crease_points=off"])
     with pytest.raises(ValueError, match="max_step = -1.0 must be finite and >= 0"):
         SolverConfig(max_step=-1.0)
     with pytest.raises(ValueError, match="guidewire_0035.*invalid soft_tip_scale"):
@@ -390,10 +397,14 @@ def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(
     560 on the other side of the 0.02 mm contact skin in one substep (bound 1). (Compared
     after 5 whole steps instead, the trajectories part by up to 0.24 mm from PCR's round-off: a
     segment-length limit or a damped step that binds in one and not the other turns a 1e-4 mm
-    difference into 0.1 mm in a substep.)"""
+    difference into 0.1 mm in a substep.) The crease points are off here: which two tubes a
+    segment's crease lies between is a discrete choice (the nearest tube at its ends and
+    midpoint), so a 1 ulp difference can move the crease point along the segment and, where
+    it binds, turn round-off into 4e-4 mm in a substep; that is the contact's, not the rod
+    solvers'."""
     kw = {"soft_hold": {"inner_contact_filter": None, "max_step": 0.0}, "defaults": {},
           "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
-    sims = {mode: pair_in_bend(SolverConfig(rod_solver=mode, **kw))
+    sims = {mode: pair_in_bend(SolverConfig(rod_solver=mode, crease_points=False, **kw))
             for mode in ("thomas", "pcr", "blocks", "twisted")}
     for mode, sim in sims.items():
         assert sim[3].rod_solver == mode
@@ -572,7 +583,8 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
     for parity in (0, 1):
         wp.launch(ck.contain_midpoints, 3, inputs=[
             model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
-            normal, state.material_coords, 3, spacing, wp.zeros(3, dtype=wp.vec4)])
+            normal, state.material_coords, 3, spacing, wp.zeros(3, dtype=wp.vec4),
+            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float)])
     out = pos.numpy()
     s = (1 - t0) ** 2 + t0 ** 2
     t1 = m / (m + 1)
@@ -593,22 +605,126 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
     for parity in (0, 1):
         wp.launch(ck.contain_midpoints, 3, inputs=[
             model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
-            normal, state.material_coords, 3, spacing, wp.array(vplanes, dtype=wp.vec4)])
+            normal, state.material_coords, 3, spacing, wp.array(vplanes, dtype=wp.vec4),
+            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float)])
     out = pos.numpy()
     assert out[0, 0] == pytest.approx(x0[0, 0] - 0.1, abs=1e-5)
     assert out[1, 1] == pytest.approx(-0.05, abs=1e-5)
     assert np.array_equal(normal.numpy()[1], [0, -1, 0])
 
 
+def test_a_segment_across_the_inner_corner_of_a_bend_gets_its_crease_point_inside():
+    """Two tubes of radius 1.5 mm meeting at a 60 degree bend (axes A along +x to the origin, B
+    from it at 60 degrees): segment 0 of a 3-vertex wire runs from B (vertex 0) to A (vertex 1)
+    past the inner corner, with both ends and its midpoint inside and a point near a quarter of
+    it 0.97 mm beyond the wall. find_creases puts its crease point where the two
+    tubes are equally far (the root of their axis-distance difference, SciPy's brentq), with
+    the plane through the crease line normal to the bisector of the two walls' normals ((0, 1,
+    0) and (-sin 60, cos 60, 0)): n = (-1/2, sqrt(3)/2, 0), and the point d / cos 30 beyond it
+    where it is d beyond both walls; contain_midpoints then moves the segment's ends along the
+    plane normal by depth (1 - t) / s and depth t / s, s = (1 - t)^2 + t^2, which puts the
+    crease point on its plane. Without find_creases and with contain_midpoints' ``crease`` 0
+    nothing is set or moved."""
+    from scipy.optimize import brentq
+
+    from endonav.devicesim import contact_kernels as ck
+
+    axes = np.array([[-30.0, 0.0, 0.0], [0.0, 0.0, 0.0], [15.0, 15.0 * np.sqrt(3.0), 0.0]])
+    tube = TubeSet.from_polyline(axes, np.full(3, 1.5))
+    dv = replace(GUIDEWIRE_0035, name="coarse", n_vertices=3, tip_arcs=())
+    b = ModelBuilder([dv], initial_inserted=[20.0], uniform_spacing=True)
+    b.add_envs([b.add_vasculature(tube)])
+    model = b.finalize("cpu")
+    state = model.state()
+    x0 = np.array([[1.443, 2.9, 0.0], [-10.0, -0.9, 0.0], [-22.0, -0.9, 0.0]], np.float32)
+    t = np.linspace(0.0, 1.0, 401)
+    pen = tube.signed_distance(x0[0] + t[:, None] * (x0[1] - x0[0])) + dv.radius
+    assert pen[0] < 0 and pen[200] < 0 and pen[-1] < 0 and pen.max() > 0.9
+
+    def axis_distance(p, a, c):
+        e = c - a
+        return np.linalg.norm(p - (a + np.clip((p - a) @ e / (e @ e), 0.0, 1.0) * e))
+
+    def point(s):
+        return x0[0] + s * (x0[1] - x0[0])
+
+    root = brentq(lambda s: axis_distance(point(s), *axes[1:]) - axis_distance(point(s), *axes[:2]),
+                  0.0, 0.5)
+    for crease in (0, 1):
+        pos = wp.array(x0, dtype=wp.vec3)
+        planes = [wp.zeros(3, dtype=wp.vec4) for _ in range(3)]  # vertex, chord, crease
+        crease_t = wp.zeros(3, dtype=float)
+        normal = wp.zeros(3, dtype=wp.vec3)
+        none = wp.zeros(3, dtype=wp.int32)
+        tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -1, dtype=wp.int32))
+        wp.launch(ck.find_contacts_tubes if crease else ck.find_contacts, 3, inputs=[
+            model.layout, model.dev, model.walls, state.fault, pos, planes[0], planes[1], normal,
+            0, none, none, state.material_coords, 1, 2.0, *tubes])
+        if crease:
+            wp.launch(ck.find_creases, 3, inputs=[
+                model.layout, model.dev, model.walls, state.fault, pos, 0, none, none,
+                planes[0], planes[1], state.material_coords, 1, 2.0, *tubes, planes[2],
+                crease_t])
+        cp, ct = planes[2].numpy()[0], float(crease_t.numpy()[0])
+        if crease == 0:
+            assert not cp.any() and ct == 0.0
+        else:
+            assert ct == pytest.approx(root, abs=2e-3)
+            q = point(ct)
+            depth = float(cp[:3] @ q - cp[3])
+            assert np.allclose(cp[:3], [-0.5, np.sqrt(3.0) / 2, 0.0], atol=1e-6)
+            beyond = tube.signed_distance(q[None])[0] + dv.radius
+            assert beyond > 0.9
+            assert depth == pytest.approx(beyond / np.cos(np.radians(30.0)), abs=1e-4)
+        none = [wp.zeros(3, dtype=wp.vec4) for _ in range(2)]  # only the crease plane binds
+        for parity in (0, 1):
+            wp.launch(ck.contain_midpoints, 3, inputs=[
+                model.layout, model.dev, state.fault, parity, none[0], pos, normal,
+                state.material_coords, 1, 2.0, none[1], crease, planes[2], crease_t])
+        out = pos.numpy()
+        if crease == 0:
+            assert np.array_equal(out, x0)
+            continue
+        s = (1.0 - ct) ** 2 + ct ** 2
+        assert np.allclose(out[0], x0[0] - depth * (1.0 - ct) / s * cp[:3], atol=1e-5)
+        assert np.allclose(out[1], x0[1] - depth * ct / s * cp[:3], atol=1e-5)
+        assert np.array_equal(out[2], x0[2])
+        assert float(cp[:3] @ (out[0] + ct * (out[1] - out[0])) - cp[3]) == pytest.approx(
+            0.0, abs=1e-5)
+    # two tubes within CREASE_ANGLE (20 degrees) of parallel get no crease point between them:
+    # a 10 degree bend, a segment from one to the other along the inner wall
+    ten = np.radians(10.0)
+    bent = np.array([[-30.0, 0.0, 0.0], [0.0, 0.0, 0.0], [30 * np.cos(ten), 30 * np.sin(ten), 0]])
+    b = ModelBuilder([dv], initial_inserted=[20.0], uniform_spacing=True)
+    b.add_envs([b.add_vasculature(TubeSet.from_polyline(bent, np.full(3, 1.5)))])
+    model = b.finalize("cpu")
+    state = model.state()
+    x1 = np.array([[8.0, 1.0 + 8.0 * np.tan(ten), 0.0], [-8.0, 1.0, 0.0], [-20.0, 1.0, 0.0]],
+                  np.float32)
+    planes = [wp.zeros(3, dtype=wp.vec4) for _ in range(3)]
+    x1 = wp.array(x1, dtype=wp.vec3)
+    none = wp.zeros(3, dtype=wp.int32)
+    tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -1, dtype=wp.int32))
+    wp.launch(ck.find_contacts_tubes, 3, inputs=[
+        model.layout, model.dev, model.walls, state.fault, x1, planes[0], planes[1],
+        wp.zeros(3, dtype=wp.vec3), 0, none, none, state.material_coords, 1, 2.0, *tubes])
+    wp.launch(ck.find_creases, 3, inputs=[
+        model.layout, model.dev, model.walls, state.fault, x1, 0, none, none, planes[0],
+        planes[1], state.material_coords, 1, 2.0, *tubes, planes[2], wp.zeros(3, dtype=float)])
+    assert planes[1].numpy()[0].any()  # the midpoint is within reach of the wall
+    assert not planes[2].numpy()[0].any()
+
+
 def test_long_segments_keep_their_chord_points_in_a_tight_bend():
     """A straight-tipped wire of 15 vertices spread evenly over its inserted length (segments
     up to 10.6 mm) pushed 20 -> 148 mm through a 90 degree bend of 6 mm centreline radius in a
-    1.5 mm tube: with the midpoint alone contained (``chord_points`` 1) the chords between the
-    contained points cut the inner wall by more than 0.4 mm (measured 0.51); with 3 points per
-    long segment (the default) no point along any segment (15 per segment checked) is more
-    than 0.2 mm beyond the wall (measured 0.14)."""
-    from dataclasses import replace
-
+    1.5 mm tube: with the midpoint alone contained (``chord_points`` 1, no crease points) the
+    chords between the contained points cut the inner wall by more than 0.4 mm (measured 0.51);
+    with 3 points per long segment (the default) no point along any segment (15 per segment
+    checked) is more than 0.2 mm beyond the wall (measured 0.14). The crease points
+    (``crease_points``, the default; off in those two) do about as well with the midpoint
+    alone (measured 0.18 mm; 0.14 with 3 chord points too: the picture of
+    tools/devicesim_chord_picture.py)."""
     rb = 6.0
     pts = [[x, 0.0, 0.0] for x in np.arange(0.0, 40.0, 0.5)]
     pts += [[40.0 + rb * np.sin(a), rb - rb * np.cos(a), 0.0]
@@ -619,18 +735,21 @@ def test_long_segments_keep_their_chord_points_in_a_tight_bend():
     dv = replace(GUIDEWIRE_0035, name="coarse", n_vertices=15, tip_arcs=())
     frac = np.linspace(0.0, 1.0, 17)[1:-1]
     worst = {}
-    for chord_points in (1, 3):
+    for chord_points, crease in ((1, False), (3, False), (1, True), (3, True)):
         b = ModelBuilder([dv], initial_inserted=[20.0], uniform_spacing=True, friction=0.1)
         b.add_envs([b.add_vasculature(tube)])
         model = b.finalize("cpu")
-        state, track = push(model, 24, config=SolverConfig(chord_points=chord_points))
+        state, track = push(model, 24, config=SolverConfig(chord_points=chord_points,
+                                                             crease_points=crease))
         assert state.fault.numpy()[0] == 0
         assert state.inserted_length.numpy()[0] == pytest.approx(20 + 24 * 40 / 7.5, abs=0.01)
         chords = track[:, :-1, None] + frac[None, None, :, None] * np.diff(track, axis=1)[
             :, :, None]
-        worst[chord_points] = (tube.signed_distance(chords.reshape(-1, 3)) + dv.radius).max()
-    assert worst[1] > 0.4
-    assert worst[3] < 0.2
+        worst[chord_points, crease] = (tube.signed_distance(chords.reshape(-1, 3))
+                                       + dv.radius).max()
+    assert worst[1, False] > 0.4
+    assert worst[3, False] < 0.2
+    assert worst[1, True] < 0.2 and worst[3, True] < 0.2
 
 
 @wp.kernel

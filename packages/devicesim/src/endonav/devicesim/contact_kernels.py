@@ -25,6 +25,9 @@ CONTACT_RANGE = wp.constant(1.0)  # mm: points this close at a substep start get
 # mm: a plane that says a point is this much farther inside than the wall really is has gone
 # stale (the point slid along a tightly curved wall) and is replaced
 STALE_PLANE = wp.constant(0.1)
+# tubes whose axes are closer to parallel than this get no crease point between them
+CREASE_ANGLE = 20.0  # degrees
+CREASE_COS = wp.constant(0.9396926)  # cos(CREASE_ANGLE)
 
 
 @wp.struct
@@ -70,6 +73,47 @@ def tube_distance(walls: Walls, k: int, p: wp.vec3):
 
 
 @wp.func
+def wall_hit(walls: Walls, g: int, p: wp.vec3):
+    """Signed distance to the union of tubes of vasculature g with the outward normal (a
+    vec4), and the index of the nearest tube; (sd = -1e9, index -1) when the point's grid cell
+    is known to be deep inside. wall_distance's walk without the index: keeping the index in
+    its loop made the CPU build of find_contacts ~10% slower, so the two stay apart."""
+    origin = walls.grid_origin[g]
+    h = walls.grid_cell_size[g]
+    dims = walls.grid_dims[g]
+    rel = (p - origin) / h
+    ci = int(wp.floor(rel[0]))
+    cj = int(wp.floor(rel[1]))
+    ck = int(wp.floor(rel[2]))
+    best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
+    best_k = int(-1)
+    scan = True
+    if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
+        cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
+        count = walls.cell_count[cell]
+        if count == DEEP_INSIDE:
+            return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
+        if count > 0:
+            scan = False
+            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
+            for m in range(count):
+                k = walls.tube_start[g] + walls.items[begin + m]
+                cand = tube_distance(walls, k, p)
+                if cand[3] < best[3]:
+                    best = cand
+                    best_k = k
+    if scan:
+        # escaped or outside the grid: brute force over this vasculature's tubes
+        for m in range(walls.tube_count[g]):
+            k = walls.tube_start[g] + m
+            cand = tube_distance(walls, k, p)
+            if cand[3] < best[3]:
+                best = cand
+                best_k = k
+    return best, best_k
+
+
+@wp.func
 def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
     """Signed distance to the union of tubes of vasculature g, with the outward normal.
     Returns sd = -1e9 when the point is known to be inside by more than the grid margin."""
@@ -104,113 +148,341 @@ def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
     return best
 
 
+@wp.func
+def tube_gap(walls: Walls, i: int, j: int, q: wp.vec3):
+    """Signed distance of q to tube i less that to tube j."""
+    return tube_distance(walls, i, q)[3] - tube_distance(walls, j, q)[3]
+
+
+@wp.func
+def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: float,
+                  t1: float, radius: float):
+    """Where along the chord a + t (b - a), t0 <= t <= t1, tube i (the nearer at t0) and tube j
+    (the nearer at t1) are equally far, and a bound on how far beyond both walls (device
+    radius included) any point of [t0, t1] can be. Each tube's signed distance is about
+    convex along a line, so it lies below its chord between t0 and t1; the smaller of the two
+    chords peaks where they cross, which bounds the union's distance there and is the first
+    guess of the crossing, refined by 4 regula falsi steps (Illinois: a bracket end kept twice
+    has its value halved), so the point moves smoothly with the segment. Returns t = -1 where
+    the bound puts the whole of [t0, t1] CONTACT_RANGE inside, or where the tubes' axes are
+    within CREASE_ANGLE of parallel (consecutive tubes of a smooth vessel: their crease is a
+    sagitta the chord points cover, and skipping them halves the crease points' cost)."""
+    ei = walls.tube_p1[i] - walls.tube_p0[i]
+    ej = walls.tube_p1[j] - walls.tube_p0[j]
+    if wp.dot(ei, ej) > CREASE_COS * wp.sqrt(wp.dot(ei, ei) * wp.dot(ej, ej)):
+        return float(-1.0), float(-1.0e30)  # nearly parallel: a shallow crease at most
+    qa = a + t0 * (b - a)
+    qb = a + t1 * (b - a)
+    fi0 = tube_distance(walls, i, qa)[3]
+    fj0 = tube_distance(walls, j, qa)[3]
+    fi1 = tube_distance(walls, i, qb)[3]
+    fj1 = tube_distance(walls, j, qb)[3]
+    g_lo = fi0 - fj0
+    g_hi = fi1 - fj1
+    if not (g_lo <= 0.0 and g_hi > g_lo):
+        return float(-1.0), float(-1.0e30)
+    s = wp.clamp(-g_lo / (g_hi - g_lo), 0.0, 1.0)
+    bound = fi0 + s * (fi1 - fi0) + radius
+    if bound <= -CONTACT_RANGE:
+        return float(-1.0), bound
+    lo = t0
+    hi = t1
+    side = int(0)
+    for _ in range(4):
+        t = lo + (hi - lo) * wp.clamp(-g_lo / wp.max(g_hi - g_lo, 1.0e-20), 0.0, 1.0)
+        g_t = tube_gap(walls, i, j, a + t * (b - a))
+        if g_t <= 0.0:
+            lo = t
+            g_lo = g_t
+            if side == -1:
+                g_hi = 0.5 * g_hi
+            side = -1
+        else:
+            hi = t
+            g_hi = g_t
+            if side == 1:
+                g_lo = 0.5 * g_lo
+            side = 1
+    return lo + (hi - lo) * wp.clamp(-g_lo / wp.max(g_hi - g_lo, 1.0e-20), 0.0, 1.0), bound
+
+
+@wp.func
+def crease_plane_at(walls: Walls, g: int, i: int, j: int, q: wp.vec3, radius: float):
+    """(plane, depth) at crease point q of tubes i and j: the plane through their crease line
+    normal to the bisector of their outward normals, n = (n_i + n_j) / |n_i + n_j| and n . p
+    <= n . q - depth / cos(half their angle), depth = q's distance beyond both walls (device
+    radius included). The half-space lies inside the union of the two tubes and turns
+    smoothly with q (the nearer tube's own plane would flip between the two where they are
+    equally far). Where a third tube is nearer at q, its plane; where the two face each other
+    (|n_i + n_j| < 0.5), the union's."""
+    h_i = tube_distance(walls, i, q)
+    h_j = tube_distance(walls, j, q)
+    full, k = wall_hit(walls, g, q)
+    if k < 0:
+        return wp.vec4(0.0), float(-1.0e30)
+    nf = wp.vec3(full[0], full[1], full[2])
+    own = wp.vec4(nf[0], nf[1], nf[2], wp.dot(nf, q) - full[3] - radius)
+    if full[3] < wp.min(h_i[3], h_j[3]) - 1.0e-4:
+        return own, full[3] + radius
+    s = wp.vec3(h_i[0] + h_j[0], h_i[1] + h_j[1], h_i[2] + h_j[2])
+    ls = wp.length(s)
+    if ls < 0.5:
+        return own, full[3] + radius
+    n = s / ls
+    depth = wp.max(h_i[3], h_j[3]) + radius
+    return wp.vec4(n[0], n[1], n[2], wp.dot(n, q) - depth * 2.0 / ls), depth
+
+
+def _find_contacts_kernel(track: bool):
+    """``find_contacts`` (track False) or ``find_contacts_tubes`` (True) as its own kernel."""
+
+    def find_contacts(
+        layout: Layout,
+        dev: Devices,
+        walls: Walls,
+        fault: wp.array(dtype=wp.int32),
+        x_start: wp.array(dtype=wp.vec3),
+        vertex_plane: wp.array(dtype=wp.vec4),
+        segment_plane: wp.array(dtype=wp.vec4),
+        contact_normal: wp.array(dtype=wp.vec3),
+        refresh: int,
+        moved: wp.array(dtype=wp.int32),
+        slaved: wp.array(dtype=wp.int32),
+        u: wp.array(dtype=float),
+        chord_points: int,
+        chord_spacing: float,
+        vertex_tube: wp.array(dtype=wp.int32),
+        mid_tube: wp.array(dtype=wp.int32),
+    ):
+        """Contact generation, once per substep from the positions at its start: every vertex and
+        every chord point of a segment (its midpoint, and on a segment longer than twice
+        ``chord_spacing`` more: ``chord_count``) within ``CONTACT_RANGE`` of the wall gets the
+        wall's tangent plane there, (n, c) with the condition n . p <= c (n outward, the device
+        radius included); the chord points' planes are ``segment_plane[tid * chord_points + j]``.
+        Within the substep the iterations keep the rod on the inner side of these planes. One
+        fixed plane per point per substep means a point in the crease where two tubes meet does
+        not flip between their normals from one iteration to the next (it did, and jammed).
+
+        With ``refresh`` = 1 (after every rod solve of the substep) the points are looked at again
+        from their current positions: a point that has no plane yet gets one, and a plane that
+        has gone stale -- it puts the point ``STALE_PLANE`` farther inside than the wall really is,
+        because the point slid along a tightly curved wall -- is replaced (in a 1.5 mm tube the
+        angled tip left the lumen by 2.3 mm while turning with the first-plane-only rule; 0.16
+        mm with this one; 0.05 mm staleness gave 0.08 mm but twice the soak's faults). Otherwise:
+        a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
+        springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
+        was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
+        a fault). A plane is otherwise kept. ``refresh`` = 2 does the same for the points that
+        restore_lengths moved (``moved``: a vertex, and the midpoint of a segment with a moved end)
+        and skips the rest.
+
+        Wire vertices carried on the catheter's centreline (``slaved``, set by carry_inner before
+        this) get no vertex plane, and a segment with both ends carried no midpoint plane:
+        carry_inner puts them back after every projection, so their wall queries (a third of a
+        navigating pair's) were spent for nothing, and projecting a carried end moved the free
+        vertex next to it off the catheter's line.
+
+        ``find_contacts_tubes`` (the kernel with ``track``) also writes the nearest tube of every
+        queried vertex and midpoint (``vertex_tube``, -2 where not queried; ``mid_tube``) for
+        find_creases; ``find_contacts`` leaves them alone (its queries do not track the index,
+        which costs the CPU build ~25% of this kernel).
+        """
+        tid = wp.tid()
+        e = tid / layout.vertices_per_env
+        g = walls.env_vasculature[e]
+        if refresh == 2:
+            # vertex tid's plane and its segment's (tid, tid + 1) midpoint plane
+            if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
+                return
+        has_vertex_plane = False
+        sp = tid * chord_points
+        if refresh == 0:
+            vertex_plane[tid] = wp.vec4(0.0)
+            for j in range(chord_points):
+                segment_plane[sp + j] = wp.vec4(0.0)
+            contact_normal[tid] = wp.vec3(0.0)
+        else:
+            pv = vertex_plane[tid]
+            has_vertex_plane = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2] > 0.5
+        if g < 0 or fault[e] != 0:
+            return
+        local = tid - e * layout.vertices_per_env
+        d = device_of(layout, dev, local)
+        i = local - dev.vertex_offset[d]
+        n = dev.n_vertices[d]
+        radius = dev.radius[d]
+        p = x_start[tid]
+        clear_a = float(-1.0e30)  # clearance of the segment's end a (unknown where carried)
+        if i < n - 1:
+            if slaved[tid] != 0:
+                vertex_plane[tid] = wp.vec4(0.0)
+                contact_normal[tid] = wp.vec3(0.0)
+                if wp.static(track):
+                    vertex_tube[tid] = -2  # not queried
+                if slaved[tid + 1] != 0:
+                    for j in range(chord_points):
+                        segment_plane[sp + j] = wp.vec4(0.0)
+                    return
+            else:
+                hit = wp.vec4(0.0)
+                if wp.static(track):
+                    hit, k_a = wall_hit(walls, g, p)
+                    vertex_tube[tid] = k_a
+                else:
+                    hit = wall_distance(walls, g, p, radius)
+                clear_a = -(hit[3] + radius)
+                if hit[3] + radius > -CONTACT_RANGE:
+                    vertex_plane[tid] = plane_for(hit, p, radius, vertex_plane[tid],
+                                                  has_vertex_plane)
+                    if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: new plane
+                        contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
+            b = x_start[tid + 1]
+            seg = wp.length(b - p)
+            m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+            # the midpoint first (point m / 2), then the others, each only if the clearances of
+            # the midpoint and of end a, less its distance from them (x 1.1: the tube distance is
+            # about 1-Lipschitz), do not already put it CONTACT_RANGE inside
+            clear_mid = float(0.0)
+            for k in range(m):
+                j = (k + m / 2) % m
+                t = float(j + 1) / float(m + 1)
+                if k > 0 and (clear_mid - 1.1 * wp.abs(t - 0.5) * seg > CONTACT_RANGE
+                              or clear_a - 1.1 * t * seg > CONTACT_RANGE):
+                    continue
+                q = p + t * (b - p)
+                hit = wp.vec4(0.0)
+                if wp.static(track):
+                    hit, k_q = wall_hit(walls, g, q)
+                    if k == 0:
+                        mid_tube[tid] = k_q
+                else:
+                    hit = wall_distance(walls, g, q, radius)
+                if k == 0:
+                    clear_mid = -(hit[3] + radius)
+                if hit[3] + radius > -CONTACT_RANGE:
+                    segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
+                                                      has_plane(segment_plane[sp + j]))
+
+    return wp.kernel(find_contacts,
+                     name="find_contacts_tubes" if track else "find_contacts")
+
+
+find_contacts = _find_contacts_kernel(False)
+find_contacts_tubes = _find_contacts_kernel(True)
+
+
+@wp.func
+def crease_point(walls: Walls, g: int, tid: int, a: wp.vec3, b: wp.vec3, k_a: int, k_mid: int,
+                 k_b: int, radius: float, crease_plane: wp.array(dtype=wp.vec4),
+                 crease_t: wp.array(dtype=float)):
+    """The crease point of segment (a, b) for find_creases: the tube crossing between a and
+    the midpoint or between the midpoint and b (whichever lies farther out) where the nearest
+    tube changes, and its plane (crease_plane_at) if it is within CONTACT_RANGE of the wall;
+    otherwise none."""
+    best_t = float(-1.0)
+    best = wp.vec4(0.0)
+    best_depth = float(-1.0e30)
+    if k_a >= 0 and k_a != k_mid:
+        t, bound = tube_crossing(walls, k_a, k_mid, a, b, 0.0, 0.5, radius)
+        if t >= 0.0:
+            plane, depth = crease_plane_at(walls, g, k_a, k_mid, a + t * (b - a), radius)
+            if depth > best_depth:
+                best, best_depth, best_t = plane, depth, t
+    if k_b >= 0 and k_b != k_mid:
+        t, bound = tube_crossing(walls, k_mid, k_b, a, b, 0.5, 1.0, radius)
+        if t >= 0.0:
+            plane, depth = crease_plane_at(walls, g, k_mid, k_b, a + t * (b - a), radius)
+            if depth > best_depth:
+                best, best_depth, best_t = plane, depth, t
+    if best_t >= 0.0 and best_depth > -CONTACT_RANGE:
+        crease_plane[tid] = best
+        crease_t[tid] = wp.clamp(best_t, 0.0625, 0.9375)  # a pinned end moves depth / (1 - t)
+    else:
+        crease_plane[tid] = wp.vec4(0.0)
+
+
 @wp.kernel
-def find_contacts(
+def find_creases(
     layout: Layout,
     dev: Devices,
     walls: Walls,
     fault: wp.array(dtype=wp.int32),
-    x_start: wp.array(dtype=wp.vec3),
-    vertex_plane: wp.array(dtype=wp.vec4),
-    segment_plane: wp.array(dtype=wp.vec4),
-    contact_normal: wp.array(dtype=wp.vec3),
+    x: wp.array(dtype=wp.vec3),
     refresh: int,
     moved: wp.array(dtype=wp.int32),
     slaved: wp.array(dtype=wp.int32),
+    vertex_plane: wp.array(dtype=wp.vec4),
+    segment_plane: wp.array(dtype=wp.vec4),
     u: wp.array(dtype=float),
     chord_points: int,
     chord_spacing: float,
+    vertex_tube: wp.array(dtype=wp.int32),
+    mid_tube: wp.array(dtype=wp.int32),
+    crease_plane: wp.array(dtype=wp.vec4),
+    crease_t: wp.array(dtype=float),
 ):
-    """Contact generation, once per substep from the positions at its start: every vertex and
-    every chord point of a segment (its midpoint, and on a segment longer than twice
-    ``chord_spacing`` more: ``chord_count``) within ``CONTACT_RANGE`` of the wall gets the
-    wall's tangent plane there, (n, c) with the condition n . p <= c (n outward, the device
-    radius included); the chord points' planes are ``segment_plane[tid * chord_points + j]``.
-    Within the substep the iterations keep the rod on the inner side of these planes. One
-    fixed plane per point per substep means a point in the crease where two tubes meet does
-    not flip between their normals from one iteration to the next (it did, and jammed).
-
-    With ``refresh`` = 1 (after every rod solve of the substep) the points are looked at again
-    from their current positions: a point that has no plane yet gets one, and a plane that
-    has gone stale -- it puts the point ``STALE_PLANE`` farther inside than the wall really is,
-    because the point slid along a tightly curved wall -- is replaced (in a 1.5 mm tube the
-    angled tip left the lumen by 2.3 mm while turning with the first-plane-only rule; 0.16
-    mm with this one; 0.05 mm staleness gave 0.08 mm but twice the soak's faults). Otherwise:
-    a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
-    springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
-    was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
-    a fault). A plane is otherwise kept. ``refresh`` = 2 does the same for the points that
-    restore_lengths moved (``moved``: a vertex, and the midpoint of a segment with a moved end)
-    and skips the rest.
-
-    Wire vertices carried on the catheter's centreline (``slaved``, set by carry_inner before
-    this) get no vertex plane, and a segment with both ends carried no midpoint plane:
-    carry_inner puts them back after every projection, so their wall queries (a third of a
-    navigating pair's) were spent for nothing, and projecting a carried end moved the free
-    vertex next to it off the catheter's line.
-    """
+    """Crease points (``SolverConfig.crease_points``), launched after every find_contacts with
+    its ``refresh``: each segment near the wall gets a plane at its crease point
+    (``crease_plane[tid]``, at ``crease_t[tid]`` along it): where the nearest tube changes
+    between its end a, its midpoint and its end b, the point between them where the two tubes
+    are equally far (``tube_crossing``), with the plane through their crease line
+    (``crease_plane_at``), kept once set through the substep like the other planes (at
+    refresh 1 only segments without one are looked at; refresh 2: those restore_lengths
+    moved). Each tube's signed distance is about convex along a chord, so between points
+    inside the union the chord leaves it only near such a crossing: a chord across the inner
+    corner of a junction or of a sharp bend, where evenly spaced points miss the corner (a
+    catheter segment of 4 mm had its ends and midpoint inside and a point at a quarter 0.57
+    mm beyond the wall, eighth-session soak). The tubes nearest to the ends and the midpoint
+    come from find_contacts_tubes (-2: not queried there, looked up here). A kernel of its
+    own: with this code inside find_contacts, the CPU build's find_contacts ran ~25% slower
+    even with the crease points off; a segment shorter than 4 CONTACT_RANGE whose ends and
+    midpoint all lack planes is skipped."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     g = walls.env_vasculature[e]
-    if refresh == 2:
-        # vertex tid's plane and its segment's (tid, tid + 1) midpoint plane
-        if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
-            return
-    has_vertex_plane = False
-    sp = tid * chord_points
     if refresh == 0:
-        vertex_plane[tid] = wp.vec4(0.0)
-        for j in range(chord_points):
-            segment_plane[sp + j] = wp.vec4(0.0)
-        contact_normal[tid] = wp.vec3(0.0)
-    else:
-        pv = vertex_plane[tid]
-        has_vertex_plane = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2] > 0.5
+        crease_plane[tid] = wp.vec4(0.0)
+    elif refresh == 1 and has_plane(crease_plane[tid]):
+        return
+    elif refresh == 2 and moved[tid] == 0 and (tid + 1 >= moved.shape[0]
+                                                or moved[tid + 1] == 0):
+        return
     if g < 0 or fault[e] != 0:
         return
     local = tid - e * layout.vertices_per_env
     d = device_of(layout, dev, local)
     i = local - dev.vertex_offset[d]
-    n = dev.n_vertices[d]
+    if i >= dev.n_vertices[d] - 1:
+        return
+    if slaved[tid] != 0 and slaved[tid + 1] != 0:  # carried on the catheter's axis
+        crease_plane[tid] = wp.vec4(0.0)
+        return
     radius = dev.radius[d]
-    p = x_start[tid]
-    clear_a = float(-1.0e30)  # clearance of the segment's end a (unknown where carried)
-    if i < n - 1:
-        if slaved[tid] != 0:
-            vertex_plane[tid] = wp.vec4(0.0)
-            contact_normal[tid] = wp.vec3(0.0)
-            if slaved[tid + 1] != 0:
-                for j in range(chord_points):
-                    segment_plane[sp + j] = wp.vec4(0.0)
-                return
-        else:
-            hit = wall_distance(walls, g, p, radius)
-            clear_a = -(hit[3] + radius)
-            if hit[3] + radius > -CONTACT_RANGE:
-                vertex_plane[tid] = plane_for(hit, p, radius, vertex_plane[tid],
-                                              has_vertex_plane)
-                if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: new plane
-                    contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
-        b = x_start[tid + 1]
-        seg = wp.length(b - p)
-        m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
-        # the midpoint first (point m / 2), then the others, each only if the clearances of
-        # the midpoint and of end a, less its distance from them (x 1.1: the tube distance is
-        # about 1-Lipschitz), do not already put it CONTACT_RANGE inside
-        clear_mid = float(0.0)
-        for k in range(m):
-            j = (k + m / 2) % m
-            t = float(j + 1) / float(m + 1)
-            if k > 0 and (clear_mid - 1.1 * wp.abs(t - 0.5) * seg > CONTACT_RANGE
-                          or clear_a - 1.1 * t * seg > CONTACT_RANGE):
-                continue
-            q = p + t * (b - p)
-            hit = wall_distance(walls, g, q, radius)
-            if k == 0:
-                clear_mid = -(hit[3] + radius)
-            if hit[3] + radius > -CONTACT_RANGE:
-                segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
-                                                  has_plane(segment_plane[sp + j]))
+    a = x[tid]
+    b = x[tid + 1]
+    seg = wp.length(b - a)
+    # find_contacts gave a plane to every point within CONTACT_RANGE of the wall: with none at
+    # either end (a carried end counts as near) nor at the midpoint, the union's distance (1-
+    # Lipschitz) keeps every point of a segment shorter than 4 CONTACT_RANGE inside
+    m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+    if (seg < 4.0 * CONTACT_RANGE and not has_plane(segment_plane[tid * chord_points + m / 2])
+            and not has_plane(vertex_plane[tid]) and slaved[tid] == 0
+            and not has_plane(vertex_plane[tid + 1]) and slaved[tid + 1] == 0):
+        crease_plane[tid] = wp.vec4(0.0)
+        return
+    k_mid = mid_tube[tid]
+    if k_mid < 0:  # deep inside
+        crease_plane[tid] = wp.vec4(0.0)
+        return
+    k_a = vertex_tube[tid]
+    if k_a == -2:  # not queried by find_contacts (carried)
+        hit_a, k_a2 = wall_hit(walls, g, a)
+        k_a = k_a2
+    k_b = vertex_tube[tid + 1]
+    if k_b == -2:  # carried, or the proximal end
+        hit_b, k_b2 = wall_hit(walls, g, b)
+        k_b = k_b2
+    crease_point(walls, g, tid, a, b, k_a, k_mid, k_b, radius, crease_plane, crease_t)
 
 
 @wp.func
@@ -301,6 +573,9 @@ def contain_midpoints(
     chord_points: int,
     chord_spacing: float,
     vertex_plane: wp.array(dtype=wp.vec4),
+    crease: int,
+    crease_plane: wp.array(dtype=wp.vec4),
+    crease_t: wp.array(dtype=float),
 ):
     """Keep the chord points of every segment inside too (its midpoint, more on a long
     segment: find_contacts), so no segment cuts a bend or a carina. A point at t along the
@@ -312,7 +587,8 @@ def contain_midpoints(
     shaft vertex 1.2 mm out through its own wall in the soak, so each vertex is then put back
     behind its own plane (projection only: contain_vertices applied the friction) by the last
     thread that moves it: the odd segment's thread for both its ends, segment 0's for the
-    tip."""
+    tip. With ``crease`` = 1 the segment's crease point (find_contacts) is kept inside its
+    plane the same way, after the chord points."""
     tid = wp.tid()
     e, d, i = vertex_owner(layout, dev, tid)
     if fault[e] != 0:
@@ -321,29 +597,40 @@ def contain_midpoints(
     if i >= n - 1 or (i % 2) != parity:
         return
     m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+    pinned = i == n - 2
     for j in range(m):
-        pl = segment_plane[tid * chord_points + j]
-        nrm = wp.vec3(pl[0], pl[1], pl[2])
-        if wp.length_sq(nrm) > 0.5:
-            t = float(j + 1) / float(m + 1)
-            a = x[tid]
-            b = x[tid + 1]
-            depth = wp.dot(nrm, a + t * (b - a)) - pl[3]
-            if depth > -CONTACT_SKIN:
-                contact_normal[tid] = nrm
-                contact_normal[tid + 1] = nrm
-            if depth > 0.0:
-                if i == n - 2:
-                    x[tid] = a - (depth / (1.0 - t)) * nrm  # b is pinned
-                else:
-                    s = (1.0 - t) * (1.0 - t) + t * t
-                    x[tid] = a - (depth * (1.0 - t) / s) * nrm
-                    x[tid + 1] = b - (depth * t / s) * nrm
+        chord_point_inside(tid, float(j + 1) / float(m + 1),
+                           segment_plane[tid * chord_points + j], pinned, x, contact_normal)
+    if crease != 0:
+        chord_point_inside(tid, crease_t[tid], crease_plane[tid], pinned, x, contact_normal)
     if parity == 1:
         behind_plane(tid, vertex_plane, x, contact_normal)
         behind_plane(tid + 1, vertex_plane, x, contact_normal)
     elif i == 0:
         behind_plane(tid, vertex_plane, x, contact_normal)
+
+
+@wp.func
+def chord_point_inside(tid: int, t: float, pl: wp.vec4, pinned: bool,
+                       x: wp.array(dtype=wp.vec3), contact_normal: wp.array(dtype=wp.vec3)):
+    """The point at t along segment (tid, tid + 1) back behind its plane ``pl`` (if it has
+    one) by moving the segment's ends along the normal (contain_midpoints); ``pinned``: the
+    proximal end stays."""
+    nrm = wp.vec3(pl[0], pl[1], pl[2])
+    if wp.length_sq(nrm) > 0.5:
+        a = x[tid]
+        b = x[tid + 1]
+        depth = wp.dot(nrm, a + t * (b - a)) - pl[3]
+        if depth > -CONTACT_SKIN:
+            contact_normal[tid] = nrm
+            contact_normal[tid + 1] = nrm
+        if depth > 0.0:
+            if pinned:
+                x[tid] = a - (depth / (1.0 - t)) * nrm  # b is pinned
+            else:
+                s = (1.0 - t) * (1.0 - t) + t * t
+                x[tid] = a - (depth * (1.0 - t) / s) * nrm
+                x[tid + 1] = b - (depth * t / s) * nrm
 
 
 @wp.func

@@ -118,6 +118,10 @@ class SolverConfig:
     # to 1.8 mm between them (eighth session, README Soak); 1: the midpoint only
     chord_points: int = 3
     chord_spacing: float = 2.0
+    # also keep each segment's crease point inside: where the nearest tube changes along it,
+    # the point between where the two tubes are equally far (contact_kernels.find_contacts):
+    # evenly spaced chord points miss the inner corner of a junction or a sharp bend
+    crease_points: bool = True
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
@@ -170,7 +174,13 @@ class SolverConfig:
             default = getattr(cls(), key)
             typ = float if default is None else type(default)
             try:
-                over[key] = typ(val)
+                if typ is bool:  # bool("0") is True
+                    flag = {"1": True, "true": True, "0": False, "false": False}
+                    if val.lower() not in flag:
+                        raise ValueError
+                    over[key] = flag[val.lower()]
+                else:
+                    over[key] = typ(val)
             except ValueError:
                 raise ValueError(f"SolverConfig: {key} = {val!r} is not a {typ.__name__}") \
                     from None
@@ -230,6 +240,12 @@ class SolverCosseratDirect:
             self._vertex_plane = wp.zeros(nv, dtype=wp.vec4)
             # chord_points planes per segment (find_contacts)
             self._segment_plane = wp.zeros(nv * self.config.chord_points, dtype=wp.vec4)
+            self._crease_plane = wp.zeros(nv, dtype=wp.vec4)  # one crease point per segment
+            self._crease_t = wp.zeros(nv, dtype=float)
+            # nearest tube of each vertex and midpoint (find_contacts_tubes -> find_creases;
+            # -2: not queried)
+            self._vertex_tube = wp.full(nv, -2, dtype=wp.int32)
+            self._mid_tube = wp.full(nv, -1, dtype=wp.int32)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
         self._rods = None  # (arrays, RodArrays) of the last solve (_rod_arrays)
         cfg = self.config
@@ -349,10 +365,7 @@ class SolverCosseratDirect:
         walled = len(m.vasculatures) > 0
         self._carry_inner(s, launch)  # first: find_contacts skips the carried wire vertices
         if walled:
-            launch(ck.find_contacts, n_vert, device=dev, inputs=[
-                m.layout, m.dev, m.walls, s.fault, self._x_prev, self._vertex_plane,
-                self._segment_plane, self._contact_normal, 0, self._moved, self._slaved,
-                s.material_coords, self.config.chord_points, self.config.chord_spacing])
+            self._find_contacts(s, self._x_prev, 0, launch)
         phases = (0,) if m.coaxial is None else (1, 2)
         for _ in range(self.config.iterations):
             for phase in phases:
@@ -378,10 +391,7 @@ class SolverCosseratDirect:
         moved points), then vertices and segment midpoints back inside them (with friction)."""
         m = self.model
         n_vert, dev = m.n_envs * m.vertices_per_env, m.device
-        launch(ck.find_contacts, n_vert, device=dev, inputs=[
-            m.layout, m.dev, m.walls, s.fault, s.positions, self._vertex_plane,
-            self._segment_plane, self._contact_normal, refresh, self._moved, self._slaved,
-            s.material_coords, self.config.chord_points, self.config.chord_spacing])
+        self._find_contacts(s, s.positions, refresh, launch)
         launch(ck.contain_vertices, n_vert, device=dev, inputs=[
             m.layout, m.dev, s.fault, m.friction, self._vertex_plane, self._x_prev,
             s.positions, self._contact_normal])
@@ -389,7 +399,26 @@ class SolverCosseratDirect:
             launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                 m.layout, m.dev, s.fault, parity, self._segment_plane, s.positions,
                 self._contact_normal, s.material_coords, self.config.chord_points,
-                self.config.chord_spacing, self._vertex_plane])
+                self.config.chord_spacing, self._vertex_plane, int(self.config.crease_points),
+                self._crease_plane, self._crease_t])
+
+    def _find_contacts(self, s: State, x, refresh: int, launch) -> None:
+        """Contact planes of the points at ``x`` (find_contacts, then find_creases where
+        ``crease_points`` is on)."""
+        m = self.model
+        n_vert, dev = m.n_envs * m.vertices_per_env, m.device
+        crease = self.config.crease_points
+        launch(ck.find_contacts_tubes if crease else ck.find_contacts, n_vert, device=dev,
+               inputs=[m.layout, m.dev, m.walls, s.fault, x, self._vertex_plane,
+                       self._segment_plane, self._contact_normal, refresh, self._moved,
+                       self._slaved, s.material_coords, self.config.chord_points,
+                       self.config.chord_spacing, self._vertex_tube, self._mid_tube])
+        if crease:
+            launch(ck.find_creases, n_vert, device=dev, inputs=[
+                m.layout, m.dev, m.walls, s.fault, x, refresh, self._moved, self._slaved,
+                self._vertex_plane, self._segment_plane, s.material_coords,
+                self.config.chord_points, self.config.chord_spacing, self._vertex_tube,
+                self._mid_tube, self._crease_plane, self._crease_t])
 
     def _solve_rods(self, s: State, p, phase: int, launch) -> None:
         """One XPBD iteration of every rod of ``phase``: the Thomas kernel, the PCR chain, or
