@@ -72,80 +72,64 @@ def tube_distance(walls: Walls, k: int, p: wp.vec3):
     return wp.vec4(nrm[0], nrm[1], nrm[2], dist - r)
 
 
-@wp.func
-def wall_hit(walls: Walls, g: int, p: wp.vec3):
-    """Signed distance to the union of tubes of vasculature g with the outward normal (a
-    vec4), and the index of the nearest tube; (sd = -1e9, index -1) when the point's grid cell
-    is known to be deep inside. wall_distance's walk without the index: keeping the index in
-    its loop made the CPU build of find_contacts ~10% slower, so the two stay apart."""
-    origin = walls.grid_origin[g]
-    h = walls.grid_cell_size[g]
-    dims = walls.grid_dims[g]
-    rel = (p - origin) / h
-    ci = int(wp.floor(rel[0]))
-    cj = int(wp.floor(rel[1]))
-    ck = int(wp.floor(rel[2]))
-    best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
-    best_k = int(-1)
-    scan = True
-    if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
-        cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
-        count = walls.cell_count[cell]
-        if count == DEEP_INSIDE:
-            return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
-        if count > 0:
-            scan = False
-            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
-            for m in range(count):
-                k = walls.tube_start[g] + walls.items[begin + m]
+def _wall_query(track: bool):
+    """The grid walk of the wall queries: the signed distance to the union of tubes of
+    vasculature g with the outward normal (a vec4), and with ``track`` the index of the
+    nearest tube (-1 without, or where the point's grid cell is known to be deep inside: sd =
+    -1e9 then). Two functions from one source: keeping the index in the loop made the CPU
+    build of find_contacts ~10% slower, so only the crease points' queries do."""
+
+    def wall_query(walls: Walls, g: int, p: wp.vec3):
+        origin = walls.grid_origin[g]
+        h = walls.grid_cell_size[g]
+        dims = walls.grid_dims[g]
+        rel = (p - origin) / h
+        ci = int(wp.floor(rel[0]))
+        cj = int(wp.floor(rel[1]))
+        ck = int(wp.floor(rel[2]))
+        best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
+        best_k = int(-1)
+        scan = True
+        if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
+            cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
+            count = walls.cell_count[cell]
+            if count == DEEP_INSIDE:
+                return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
+            if count > 0:
+                scan = False
+                begin = walls.grid_item_start[g] + walls.cell_begin[cell]
+                for m in range(count):
+                    k = walls.tube_start[g] + walls.items[begin + m]
+                    cand = tube_distance(walls, k, p)
+                    if cand[3] < best[3]:
+                        best = cand
+                        if wp.static(track):
+                            best_k = k
+        if scan:
+            # escaped or outside the grid: brute force over this vasculature's tubes
+            for m in range(walls.tube_count[g]):
+                k = walls.tube_start[g] + m
                 cand = tube_distance(walls, k, p)
                 if cand[3] < best[3]:
                     best = cand
-                    best_k = k
-    if scan:
-        # escaped or outside the grid: brute force over this vasculature's tubes
-        for m in range(walls.tube_count[g]):
-            k = walls.tube_start[g] + m
-            cand = tube_distance(walls, k, p)
-            if cand[3] < best[3]:
-                best = cand
-                best_k = k
-    return best, best_k
+                    if wp.static(track):
+                        best_k = k
+        return best, best_k
+
+    return wp.func(wall_query, name="wall_hit" if track else "wall_walk")
+
+
+# (vec4 hit, nearest tube index) of point p in vasculature g
+wall_hit = _wall_query(True)
+_wall_walk = _wall_query(False)
 
 
 @wp.func
 def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
     """Signed distance to the union of tubes of vasculature g, with the outward normal.
     Returns sd = -1e9 when the point is known to be inside by more than the grid margin."""
-    origin = walls.grid_origin[g]
-    h = walls.grid_cell_size[g]
-    dims = walls.grid_dims[g]
-    rel = (p - origin) / h
-    ci = int(wp.floor(rel[0]))
-    cj = int(wp.floor(rel[1]))
-    ck = int(wp.floor(rel[2]))
-    best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
-    scan = True
-    if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
-        cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
-        count = walls.cell_count[cell]
-        if count == DEEP_INSIDE:
-            return wp.vec4(0.0, 0.0, 0.0, -1.0e9)
-        if count > 0:
-            scan = False
-            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
-            for m in range(count):
-                k = walls.tube_start[g] + walls.items[begin + m]
-                cand = tube_distance(walls, k, p)
-                if cand[3] < best[3]:
-                    best = cand
-    if scan:
-        # escaped or outside the grid: brute force over this vasculature's tubes
-        for m in range(walls.tube_count[g]):
-            cand = tube_distance(walls, walls.tube_start[g] + m, p)
-            if cand[3] < best[3]:
-                best = cand
-    return best
+    hit, k = _wall_walk(walls, g, p)
+    return hit
 
 
 @wp.func
