@@ -119,7 +119,7 @@ class SolverConfig:
     chord_points: int = 3
     chord_spacing: float = 2.0
     # also keep each segment's crease point inside: where the nearest tube changes along it,
-    # the point between where the two tubes are equally far (contact_kernels.find_contacts):
+    # the point between where the two tubes are equally far (contact_kernels.find_creases):
     # evenly spaced chord points miss the inner corner of a junction or a sharp bend
     crease_points: bool = True
 
