@@ -142,19 +142,19 @@ def tube_gap(walls: Walls, i: int, j: int, q: wp.vec3):
 def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: float,
                   t1: float, radius: float):
     """Where along the chord a + t (b - a), t0 <= t <= t1, tube i (the nearer at t0) and tube j
-    (the nearer at t1) are equally far, and a bound on how far beyond both walls (device
-    radius included) any point of [t0, t1] can be. Each tube's signed distance is about
-    convex along a line, so it lies below its chord between t0 and t1; the smaller of the two
-    chords peaks where they cross, which bounds the union's distance there and is the first
-    guess of the crossing, refined by 4 regula falsi steps (Illinois: a bracket end kept twice
-    has its value halved), so the point moves smoothly with the segment. Returns t = -1 where
-    the bound puts the whole of [t0, t1] CONTACT_RANGE inside, or where the tubes' axes are
-    within CREASE_ANGLE of parallel (consecutive tubes of a smooth vessel: their crease is a
-    sagitta the chord points cover, and skipping them halves the crease points' cost)."""
+    (the nearer at t1) are equally far. Each tube's signed distance is about convex along a
+    line, so it lies below its chord between t0 and t1; the smaller of the two chords peaks
+    where they cross, which bounds the union's distance (device radius included) over [t0,
+    t1] and is the first guess of the crossing, refined by 4 regula falsi steps (Illinois: a
+    bracket end kept twice has its value halved), so the point moves smoothly with the
+    segment. Returns t = -1 where the bound puts the whole of [t0, t1] CONTACT_RANGE inside,
+    or where the tubes' axes are within CREASE_ANGLE of parallel (consecutive tubes of a
+    smooth vessel: their crease is a sagitta the chord points cover, and skipping them halves
+    the crease points' cost)."""
     ei = walls.tube_p1[i] - walls.tube_p0[i]
     ej = walls.tube_p1[j] - walls.tube_p0[j]
     if wp.dot(ei, ej) > CREASE_COS * wp.sqrt(wp.dot(ei, ei) * wp.dot(ej, ej)):
-        return float(-1.0), float(-1.0e30)  # nearly parallel: a shallow crease at most
+        return float(-1.0)  # nearly parallel: a shallow crease at most
     qa = a + t0 * (b - a)
     qb = a + t1 * (b - a)
     fi0 = tube_distance(walls, i, qa)[3]
@@ -164,11 +164,10 @@ def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: floa
     g_lo = fi0 - fj0
     g_hi = fi1 - fj1
     if not (g_lo <= 0.0 and g_hi > g_lo):
-        return float(-1.0), float(-1.0e30)
+        return float(-1.0)
     s = wp.clamp(-g_lo / (g_hi - g_lo), 0.0, 1.0)
-    bound = fi0 + s * (fi1 - fi0) + radius
-    if bound <= -CONTACT_RANGE:
-        return float(-1.0), bound
+    if fi0 + s * (fi1 - fi0) + radius <= -CONTACT_RANGE:  # the bound
+        return float(-1.0)
     lo = t0
     hi = t1
     side = int(0)
@@ -187,7 +186,7 @@ def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: floa
             if side == 1:
                 g_lo = 0.5 * g_lo
             side = 1
-    return lo + (hi - lo) * wp.clamp(-g_lo / wp.max(g_hi - g_lo, 1.0e-20), 0.0, 1.0), bound
+    return lo + (hi - lo) * wp.clamp(-g_lo / wp.max(g_hi - g_lo, 1.0e-20), 0.0, 1.0)
 
 
 @wp.func
@@ -367,13 +366,13 @@ def crease_point(walls: Walls, g: int, tid: int, a: wp.vec3, b: wp.vec3, k_a: in
     best = wp.vec4(0.0)
     best_depth = float(-1.0e30)
     if k_a >= 0 and k_a != k_mid:
-        t, bound = tube_crossing(walls, k_a, k_mid, a, b, 0.0, 0.5, radius)
+        t = tube_crossing(walls, k_a, k_mid, a, b, 0.0, 0.5, radius)
         if t >= 0.0:
             plane, depth = crease_plane_at(walls, g, k_a, k_mid, a + t * (b - a), radius)
             if depth > best_depth:
                 best, best_depth, best_t = plane, depth, t
     if k_b >= 0 and k_b != k_mid:
-        t, bound = tube_crossing(walls, k_mid, k_b, a, b, 0.5, 1.0, radius)
+        t = tube_crossing(walls, k_mid, k_b, a, b, 0.5, 1.0, radius)
         if t >= 0.0:
             plane, depth = crease_plane_at(walls, g, k_mid, k_b, a + t * (b - a), radius)
             if depth > best_depth:
