@@ -636,6 +636,7 @@ def test_a_segment_across_the_inner_corner_of_a_bend_gets_its_crease_point_insid
     b.add_envs([b.add_vasculature(tube)])
     model = b.finalize("cpu")
     state = model.state()
+    known = (wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=wp.vec4))  # (not read: use_known 0)
     x0 = np.array([[1.443, 2.9, 0.0], [-10.0, -0.9, 0.0], [-22.0, -0.9, 0.0]], np.float32)
     t = np.linspace(0.0, 1.0, 401)
     pen = tube.signed_distance(x0[0] + t[:, None] * (x0[1] - x0[0])) + dv.radius
@@ -656,10 +657,10 @@ def test_a_segment_across_the_inner_corner_of_a_bend_gets_its_crease_point_insid
         crease_t = wp.zeros(3, dtype=float)
         normal = wp.zeros(3, dtype=wp.vec3)
         none = wp.zeros(3, dtype=wp.int32)
-        tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -1, dtype=wp.int32))
-        wp.launch(ck.find_contacts_tubes if crease else ck.find_contacts, 3, inputs=[
+        tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -2, dtype=wp.int32))
+        wp.launch(ck.find_contacts, 3, inputs=[
             model.layout, model.dev, model.walls, state.fault, pos, planes[0], planes[1], normal,
-            0, none, none, state.material_coords, 1, 2.0, *tubes])
+            0, none, none, state.material_coords, 1, 2.0, *tubes, 0, *known])
         if crease:
             wp.launch(ck.find_creases, 3, inputs=[
                 model.layout, model.dev, model.walls, state.fault, pos, 0, none, none,
@@ -704,10 +705,11 @@ def test_a_segment_across_the_inner_corner_of_a_bend_gets_its_crease_point_insid
     planes = [wp.zeros(3, dtype=wp.vec4) for _ in range(3)]
     x1 = wp.array(x1, dtype=wp.vec3)
     none = wp.zeros(3, dtype=wp.int32)
-    tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -1, dtype=wp.int32))
-    wp.launch(ck.find_contacts_tubes, 3, inputs=[
+    tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -2, dtype=wp.int32))
+    wp.launch(ck.find_contacts, 3, inputs=[
         model.layout, model.dev, model.walls, state.fault, x1, planes[0], planes[1],
-        wp.zeros(3, dtype=wp.vec3), 0, none, none, state.material_coords, 1, 2.0, *tubes])
+        wp.zeros(3, dtype=wp.vec3), 0, none, none, state.material_coords, 1, 2.0, *tubes, 0,
+        *known])
     wp.launch(ck.find_creases, 3, inputs=[
         model.layout, model.dev, model.walls, state.fault, x1, 0, none, none, planes[0],
         planes[1], state.material_coords, 1, 2.0, *tubes, planes[2], wp.zeros(3, dtype=float)])
@@ -791,3 +793,97 @@ def test_the_kernels_vertex_distribution_matches_the_float64_reference_at_every_
         # no degenerate segment: none shorter than h_tip, or than a uniform spread when short
         shortest = np.minimum(dv.h_tip, lengths / (dv.n_vertices - 1))
         assert np.all(seg.min(axis=1) > 0.999 * shortest)
+
+
+def test_the_lipschitz_bound_holds_for_a_tapering_tube_and_is_nearly_reached():
+    """``lipschitz_bound``: a cone whose radius falls 3 -> 1 mm over 4 mm of axis (s = 0.5)
+    gives sqrt(1.25); over 2000 random pairs of points near it the signed distance changes by
+    at most that times their distance, and within 1% of it for some pair (a bound, not a
+    guess); a cylinder gives the floor of 1.1."""
+    from endonav.devicesim.model import lipschitz_bound
+
+    cone = TubeSet.from_polyline(np.array([[0.0, 0, 0], [4.0, 0, 0]]), np.array([3.0, 1.0]))
+    bound = lipschitz_bound(cone)
+    assert bound == pytest.approx(np.sqrt(1.25), rel=1e-12)
+    rng = np.random.default_rng(0)
+    p = rng.uniform([0.5, -4, -4], [3.5, 4, 4], (2000, 3))
+    q = p + rng.normal(size=(2000, 3)) * 0.01
+    rate = np.abs(cone.signed_distance(p) - cone.signed_distance(q)) / np.linalg.norm(p - q,
+                                                                                     axis=1)
+    assert rate.max() <= bound * (1 + 1e-6)
+    assert rate.max() > 0.99 * bound
+    straight = TubeSet.from_polyline(np.array([[0.0, 0, 0], [9.0, 0, 0]]), np.full(2, 2.0))
+    assert lipschitz_bound(straight) == 1.1
+
+
+def test_a_chord_point_next_to_a_deep_midpoint_is_still_queried():
+    """A wide tube (radius 6 mm, x < 4) narrowing over a cone to 1.5 mm (x > 10): segment 0
+    of a wire runs 44 mm from the narrow part (end a at x = 22, 1 mm off the axis: 0.056 mm
+    from the wall) to the wide part; its midpoint (x = 0, 5 mm inside) lies in a grid cell
+    marked deep inside, for which the query only knows "more than the grid margin inside".
+    The chord point at a quarter (x = 11, in the narrow part, as near the wall as end a) must
+    still be queried and get the narrow tube's wall plane: a deep midpoint's clearance is the
+    margin less the radius (0.5 mm), not the 1e9 the query returns (before the tenth session
+    its neighbours were skipped as if a billion mm inside). The point at three quarters (x =
+    -11) and the deep midpoint get none."""
+    from endonav.devicesim import contact_kernels as ck
+
+    axis = np.array([[-40.0, 0, 0], [4.0, 0, 0], [10.0, 0, 0], [60.0, 0, 0]])
+    tube = TubeSet.from_polyline(axis, np.array([6.0, 6.0, 1.5, 1.5]))
+    dv = replace(GUIDEWIRE_0035, name="coarse", n_vertices=3, tip_arcs=())
+    b = ModelBuilder([dv], initial_inserted=[88.0], uniform_spacing=True)
+    b.add_envs([b.add_vasculature(tube)])
+    model = b.finalize("cpu")
+    state = model.state()
+    reset_envs(model, state)  # material coordinates: segments of 44 mm, 3 chord points each
+    assert np.allclose(np.diff(state.material_coords.numpy()), 44.0)
+    x = wp.array(np.array([[22.0, 1.0, 0.0], [-22.0, 1.0, 0.0], [-30.0, 1.0, 0.0]],
+                          np.float32), dtype=wp.vec3)
+    assert tube.signed_distance(np.array([[11.0, 1.0, 0.0]]))[0] == pytest.approx(-0.5)
+    planes = (wp.zeros(3, dtype=wp.vec4), wp.zeros(9, dtype=wp.vec4))
+    tubes = (wp.full(3, -2, dtype=wp.int32), wp.full(3, -2, dtype=wp.int32))
+    none = wp.zeros(3, dtype=wp.int32)
+    wp.launch(ck.find_contacts, 3, inputs=[
+        model.layout, model.dev, model.walls, state.fault, x, planes[0], planes[1],
+        wp.zeros(3, dtype=wp.vec3), 0, none, none, state.material_coords, 3, 2.0, *tubes, 1,
+        wp.zeros(3, dtype=wp.vec4), wp.zeros(9, dtype=wp.vec4)])
+    assert tubes[1].numpy()[0] == -1  # the midpoint's cell is deep inside
+    chord = planes[1].numpy()[:3]  # t = 1/4, 1/2, 3/4
+    assert np.allclose(chord[0], [0.0, 1.0, 0.0, 1.5 - dv.radius], atol=1e-6)
+    assert not chord[1].any() and not chord[2].any()
+    assert np.allclose(planes[0].numpy()[0], [0.0, 1.0, 0.0, 1.5 - dv.radius], atol=1e-6)
+
+
+def test_known_clearances_skip_queries_and_change_no_step():
+    """SolverConfig.known_clearance: a point whose last wall query, less lipschitz times the
+    distance it has moved since, still puts it beyond CONTACT_RANGE is not queried again. Wire
+    and catheter pushed and turned for 20 control steps through synthetic patient 0 give
+    bit-identical positions and orientations with and without it, while with it queries of
+    free vertices were skipped (vertex_tube -2 after a step; none without)."""
+    from endonav.devicesim.soak import load_trees, random_start
+
+    tree = load_trees([0])[0]
+    runs = {}
+    for known in (False, True):
+        b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
+        b.add_envs([b.add_vasculature(TubeSet.from_vessel_tree(tree))])
+        model = b.finalize("cpu")
+        state = model.state()
+        path, lengths = random_start(tree, np.random.default_rng(3), 2)
+        reset_envs(model, state, envs=[0], inserted_length=lengths, path_points=path)
+        solver = SolverCosseratDirect(model, SolverConfig(known_clearance=known))
+        control = model.control()
+        control.translation_speed.assign(np.array([30.0, 20.0], np.float32))
+        control.rotation_speed.assign(np.array([1.5, -1.0], np.float32))
+        queried = np.ones(model.vertices_per_env, bool)  # the proximal ends never are
+        queried[[model.device_slice(d).stop - 1 for d in range(2)]] = False
+        skipped = 0
+        for _ in range(20):
+            solver.step(state, state, control)
+            free = (solver._slaved.numpy() == 0) & queried
+            skipped += int(np.sum(free & (solver._vertex_tube.numpy() == -2)))
+        assert not state.fault.numpy().any()
+        runs[known] = (state.positions.numpy(), state.orientations.numpy(), skipped)
+    assert np.array_equal(runs[False][0], runs[True][0])
+    assert np.array_equal(runs[False][1], runs[True][1])
+    assert runs[False][2] == 0 and runs[True][2] > 100, (runs[False][2], runs[True][2])

@@ -50,17 +50,30 @@ class Walls:
     cell_count: wp.array(dtype=wp.int32)
     items: wp.array(dtype=wp.int32)
     friction: float
+    # mm: a point in a DEEP_INSIDE cell is at least this far inside the wall (the grid's margin)
+    deep_margin: float
+    # per vasculature: a bound on how fast the union's signed distance changes along any path
+    # (>= 1.1; a tube whose radius changes by s per mm of axis has sqrt(1 + s^2))
+    lipschitz: wp.array(dtype=float)
+
+
+@wp.func
+def tube_sd(walls: Walls, k: int, p: wp.vec3):
+    """Signed distance of p to tube k (the wall queries' inner loop: no normal)."""
+    a = walls.tube_p0[k]
+    e = walls.tube_p1[k] - a
+    t = wp.clamp(wp.dot(p - a, e) / wp.max(wp.dot(e, e), 1.0e-12), 0.0, 1.0)
+    return wp.length(p - (a + t * e)) - (walls.tube_r0[k] + t * (walls.tube_r1[k]
+                                                                 - walls.tube_r0[k]))
 
 
 @wp.func
 def tube_distance(walls: Walls, k: int, p: wp.vec3):
     """(outward normal, signed distance) of p to tube k, packed in a vec4."""
     a = walls.tube_p0[k]
-    b = walls.tube_p1[k]
-    e = b - a
+    e = walls.tube_p1[k] - a
     t = wp.clamp(wp.dot(p - a, e) / wp.max(wp.dot(e, e), 1.0e-12), 0.0, 1.0)
-    c = a + t * e
-    off = p - c
+    off = p - (a + t * e)
     dist = wp.length(off)
     nrm = wp.vec3(0.0)
     if dist > 1.0e-9:
@@ -68,68 +81,61 @@ def tube_distance(walls: Walls, k: int, p: wp.vec3):
     else:
         # on the axis: any direction normal to it
         nrm = wp.normalize(wp.cross(e, wp.vec3(0.577, 0.577, 0.577)))
-    r = walls.tube_r0[k] + t * (walls.tube_r1[k] - walls.tube_r0[k])
-    return wp.vec4(nrm[0], nrm[1], nrm[2], dist - r)
-
-
-def _wall_query(track: bool):
-    """The grid walk of the wall queries: the signed distance to the union of tubes of
-    vasculature g with the outward normal (a vec4), and with ``track`` the index of the
-    nearest tube (-1 without, or where the point's grid cell is known to be deep inside: sd =
-    -1e9 then). Two functions from one source: keeping the index in the loop made the CPU
-    build of find_contacts ~10% slower, so only the crease points' queries do."""
-
-    def wall_query(walls: Walls, g: int, p: wp.vec3):
-        origin = walls.grid_origin[g]
-        h = walls.grid_cell_size[g]
-        dims = walls.grid_dims[g]
-        rel = (p - origin) / h
-        ci = int(wp.floor(rel[0]))
-        cj = int(wp.floor(rel[1]))
-        ck = int(wp.floor(rel[2]))
-        best = wp.vec4(0.0, 0.0, 0.0, 1.0e30)
-        best_k = int(-1)
-        scan = True
-        if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
-            cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
-            count = walls.cell_count[cell]
-            if count == DEEP_INSIDE:
-                return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
-            if count > 0:
-                scan = False
-                begin = walls.grid_item_start[g] + walls.cell_begin[cell]
-                for m in range(count):
-                    k = walls.tube_start[g] + walls.items[begin + m]
-                    cand = tube_distance(walls, k, p)
-                    if cand[3] < best[3]:
-                        best = cand
-                        if wp.static(track):
-                            best_k = k
-        if scan:
-            # escaped or outside the grid: brute force over this vasculature's tubes
-            for m in range(walls.tube_count[g]):
-                k = walls.tube_start[g] + m
-                cand = tube_distance(walls, k, p)
-                if cand[3] < best[3]:
-                    best = cand
-                    if wp.static(track):
-                        best_k = k
-        return best, best_k
-
-    return wp.func(wall_query, name="wall_hit" if track else "wall_walk")
-
-
-# (vec4 hit, nearest tube index) of point p in vasculature g
-wall_hit = _wall_query(True)
-_wall_walk = _wall_query(False)
+    return wp.vec4(nrm[0], nrm[1], nrm[2],
+                   dist - (walls.tube_r0[k] + t * (walls.tube_r1[k] - walls.tube_r0[k])))
 
 
 @wp.func
-def wall_distance(walls: Walls, g: int, p: wp.vec3, margin: float):
-    """Signed distance to the union of tubes of vasculature g, with the outward normal.
-    Returns sd = -1e9 when the point is known to be inside by more than the grid margin."""
-    hit, k = _wall_walk(walls, g, p)
-    return hit
+def wall_hit(walls: Walls, g: int, p: wp.vec3):
+    """(vec4 hit, nearest tube) of point p in vasculature g: the signed distance to the union
+    of its tubes with the outward normal, and the index of the nearest tube (-1 where the
+    point's grid cell is known to be deep inside: sd = -1e9 then). The grid walk compares
+    distances only (tube_sd); the normal is that of the nearest tube, computed once."""
+    origin = walls.grid_origin[g]
+    h = walls.grid_cell_size[g]
+    dims = walls.grid_dims[g]
+    rel = (p - origin) / h
+    ci = int(wp.floor(rel[0]))
+    cj = int(wp.floor(rel[1]))
+    ck = int(wp.floor(rel[2]))
+    best = float(1.0e30)
+    best_k = int(-1)
+    scan = True
+    if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
+        cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
+        count = walls.cell_count[cell]
+        if count == DEEP_INSIDE:
+            return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
+        if count > 0:
+            scan = False
+            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
+            for m in range(count):
+                k = walls.tube_start[g] + walls.items[begin + m]
+                d = tube_sd(walls, k, p)
+                if d < best:
+                    best = d
+                    best_k = k
+    if scan:
+        # escaped or outside the grid: brute force over this vasculature's tubes
+        for m in range(walls.tube_count[g]):
+            k = walls.tube_start[g] + m
+            d = tube_sd(walls, k, p)
+            if d < best:
+                best = d
+                best_k = k
+    if best_k < 0:  # a vasculature without tubes
+        return wp.vec4(0.0, 0.0, 0.0, 1.0e30), best_k
+    return tube_distance(walls, best_k, p), best_k
+
+
+@wp.func
+def clearance(walls: Walls, hit: wp.vec4, radius: float):
+    """How far inside the wall a point with wall query ``hit`` is (device radius included): a
+    lower bound, ``deep_margin`` - radius, where the query only knows the point is deep."""
+    sd = hit[3]
+    if sd <= -1.0e8:
+        sd = -walls.deep_margin
+    return -(sd + radius)
 
 
 @wp.func
@@ -216,142 +222,154 @@ def crease_plane_at(walls: Walls, g: int, i: int, j: int, q: wp.vec3, radius: fl
     return wp.vec4(n[0], n[1], n[2], wp.dot(n, q) - depth * 2.0 / ls), depth
 
 
-def _find_contacts_kernel(track: bool):
-    """``find_contacts`` (track False) or ``find_contacts_tubes`` (True) as its own kernel."""
+@wp.func
+def known_far(known: wp.vec4, q: wp.vec3, lip: float):
+    """Lower bound on the clearance of point q from a point whose clearance was measured
+    (``known``: its position, and the clearance there), and whether it puts q beyond
+    CONTACT_RANGE (with 1 um to spare for round-off)."""
+    lb = known[3] - lip * wp.length(q - wp.vec3(known[0], known[1], known[2]))
+    return lb, lb > CONTACT_RANGE + 1.0e-3
 
-    def find_contacts(
-        layout: Layout,
-        dev: Devices,
-        walls: Walls,
-        fault: wp.array(dtype=wp.int32),
-        x_start: wp.array(dtype=wp.vec3),
-        vertex_plane: wp.array(dtype=wp.vec4),
-        segment_plane: wp.array(dtype=wp.vec4),
-        contact_normal: wp.array(dtype=wp.vec3),
-        refresh: int,
-        moved: wp.array(dtype=wp.int32),
-        slaved: wp.array(dtype=wp.int32),
-        u: wp.array(dtype=float),
-        chord_points: int,
-        chord_spacing: float,
-        vertex_tube: wp.array(dtype=wp.int32),
-        mid_tube: wp.array(dtype=wp.int32),
-    ):
-        """Contact generation, once per substep from the positions at its start: every vertex and
-        every chord point of a segment (its midpoint, and on a segment longer than twice
-        ``chord_spacing`` more: ``chord_count``) within ``CONTACT_RANGE`` of the wall gets the
-        wall's tangent plane there, (n, c) with the condition n . p <= c (n outward, the device
-        radius included); the chord points' planes are ``segment_plane[tid * chord_points + j]``.
-        Within the substep the iterations keep the rod on the inner side of these planes. One
-        fixed plane per point per substep means a point in the crease where two tubes meet does
-        not flip between their normals from one iteration to the next (it did, and jammed).
 
-        With ``refresh`` = 1 (after every rod solve of the substep) the points are looked at again
-        from their current positions: a point that has no plane yet gets one, and a plane that
-        has gone stale -- it puts the point ``STALE_PLANE`` farther inside than the wall really is,
-        because the point slid along a tightly curved wall -- is replaced (in a 1.5 mm tube the
-        angled tip left the lumen by 2.3 mm while turning with the first-plane-only rule; 0.16
-        mm with this one; 0.05 mm staleness gave 0.08 mm but twice the soak's faults). Otherwise:
-        a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
-        springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
-        was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
-        a fault). A plane is otherwise kept. ``refresh`` = 2 does the same for the points that
-        restore_lengths moved (``moved``: a vertex, and the midpoint of a segment with a moved end)
-        and skips the rest.
+@wp.kernel
+def find_contacts(
+    layout: Layout,
+    dev: Devices,
+    walls: Walls,
+    fault: wp.array(dtype=wp.int32),
+    x_start: wp.array(dtype=wp.vec3),
+    vertex_plane: wp.array(dtype=wp.vec4),
+    segment_plane: wp.array(dtype=wp.vec4),
+    contact_normal: wp.array(dtype=wp.vec3),
+    refresh: int,
+    moved: wp.array(dtype=wp.int32),
+    slaved: wp.array(dtype=wp.int32),
+    u: wp.array(dtype=float),
+    chord_points: int,
+    chord_spacing: float,
+    vertex_tube: wp.array(dtype=wp.int32),
+    mid_tube: wp.array(dtype=wp.int32),
+    use_known: int,
+    vertex_known: wp.array(dtype=wp.vec4),
+    segment_known: wp.array(dtype=wp.vec4),
+):
+    """Contact generation, once per substep from the positions at its start: every vertex and
+    every chord point of a segment (its midpoint, and on a segment longer than twice
+    ``chord_spacing`` more: ``chord_count``) within ``CONTACT_RANGE`` of the wall gets the
+    wall's tangent plane there, (n, c) with the condition n . p <= c (n outward, the device
+    radius included); the chord points' planes are ``segment_plane[tid * chord_points + j]``.
+    Within the substep the iterations keep the rod on the inner side of these planes. One
+    fixed plane per point per substep means a point in the crease where two tubes meet does
+    not flip between their normals from one iteration to the next (it did, and jammed).
 
-        Wire vertices carried on the catheter's centreline (``slaved``, set by carry_inner before
-        this) get no vertex plane, and a segment with both ends carried no midpoint plane:
-        carry_inner puts them back after every projection, so their wall queries (a third of a
-        navigating pair's) were spent for nothing, and projecting a carried end moved the free
-        vertex next to it off the catheter's line.
+    With ``refresh`` = 1 (after every rod solve of the substep) the points are looked at again
+    from their current positions: a point that has no plane yet gets one, and a plane that
+    has gone stale -- it puts the point ``STALE_PLANE`` farther inside than the wall really is,
+    because the point slid along a tightly curved wall -- is replaced (in a 1.5 mm tube the
+    angled tip left the lumen by 2.3 mm while turning with the first-plane-only rule; 0.16
+    mm with this one; 0.05 mm staleness gave 0.08 mm but twice the soak's faults). Otherwise:
+    a quasi-static rod can move millimetres in one substep (a catheter tip laid straight
+    springs to its 40 degree curve: 5.8 mm in 1/150 s) and would otherwise cross a wall it
+    was more than ``CONTACT_RANGE`` from at the substep's start (it did: 1.3 mm outside, then
+    a fault). A plane is otherwise kept. ``refresh`` = 2 does the same for the points that
+    restore_lengths moved (``moved``: a vertex, and the midpoint of a segment with a moved end)
+    and skips the rest.
 
-        ``find_contacts_tubes`` (the kernel with ``track``) also writes the nearest tube of every
-        queried vertex and midpoint (``vertex_tube``, -2 where not queried; ``mid_tube``) for
-        find_creases; ``find_contacts`` leaves them alone (its queries do not track the index,
-        which costs the CPU build ~25% of this kernel).
-        """
-        tid = wp.tid()
-        e = tid / layout.vertices_per_env
-        g = walls.env_vasculature[e]
-        if refresh == 2:
-            # vertex tid's plane and its segment's (tid, tid + 1) midpoint plane
-            if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
-                return
-        has_vertex_plane = False
-        sp = tid * chord_points
-        if refresh == 0:
-            vertex_plane[tid] = wp.vec4(0.0)
-            for j in range(chord_points):
-                segment_plane[sp + j] = wp.vec4(0.0)
-            contact_normal[tid] = wp.vec3(0.0)
-        else:
-            pv = vertex_plane[tid]
-            has_vertex_plane = pv[0] * pv[0] + pv[1] * pv[1] + pv[2] * pv[2] > 0.5
-        if g < 0 or fault[e] != 0:
+    Wire vertices carried on the catheter's centreline (``slaved``, set by carry_inner before
+    this) get no vertex plane, and a segment with both ends carried no midpoint plane:
+    carry_inner puts them back after every projection, so their wall queries (a third of a
+    navigating pair's) were spent for nothing, and projecting a carried end moved the free
+    vertex next to it off the catheter's line.
+
+    Known clearances (``use_known``, SolverConfig.known_clearance): every query leaves its
+    point and the clearance there in ``vertex_known[tid]`` / ``segment_known[tid *
+    chord_points + j]``; a later query of the same point is skipped where that record, less
+    ``walls.lipschitz`` times the distance moved since, still puts it beyond CONTACT_RANGE --
+    the query would have given it no plane and changed none. Same planes, same trajectories
+    (tested); about half a navigating pair's queries are of points 1-4 mm inside the wall.
+
+    Writes the nearest tube of every queried vertex and midpoint (``vertex_tube``, -2 where
+    not queried; ``mid_tube``, -2 where not queried) for find_creases.
+    """
+    tid = wp.tid()
+    e = tid / layout.vertices_per_env
+    g = walls.env_vasculature[e]
+    if refresh == 2:
+        # vertex tid's plane and its segment's (tid, tid + 1) midpoint plane
+        if moved[tid] == 0 and (tid + 1 >= moved.shape[0] or moved[tid + 1] == 0):
             return
-        local = tid - e * layout.vertices_per_env
-        d = device_of(layout, dev, local)
-        i = local - dev.vertex_offset[d]
-        n = dev.n_vertices[d]
-        radius = dev.radius[d]
-        p = x_start[tid]
-        clear_a = float(-1.0e30)  # clearance of the segment's end a (unknown where carried)
-        if i < n - 1:
-            if slaved[tid] != 0:
-                vertex_plane[tid] = wp.vec4(0.0)
-                contact_normal[tid] = wp.vec3(0.0)
-                if wp.static(track):
-                    vertex_tube[tid] = -2  # not queried
-                if slaved[tid + 1] != 0:
-                    for j in range(chord_points):
-                        segment_plane[sp + j] = wp.vec4(0.0)
-                    return
+    has_vertex_plane = False
+    sp = tid * chord_points
+    if refresh == 0:
+        vertex_plane[tid] = wp.vec4(0.0)
+        for j in range(chord_points):
+            segment_plane[sp + j] = wp.vec4(0.0)
+        contact_normal[tid] = wp.vec3(0.0)
+    else:
+        has_vertex_plane = has_plane(vertex_plane[tid])
+    if g < 0 or fault[e] != 0:
+        return
+    local = tid - e * layout.vertices_per_env
+    d = device_of(layout, dev, local)
+    i = local - dev.vertex_offset[d]
+    n = dev.n_vertices[d]
+    radius = dev.radius[d]
+    lip = walls.lipschitz[g]
+    p = x_start[tid]
+    clear_a = float(-1.0e30)  # clearance of the segment's end a (unknown where carried)
+    if i < n - 1:
+        if slaved[tid] != 0:
+            vertex_plane[tid] = wp.vec4(0.0)
+            contact_normal[tid] = wp.vec3(0.0)
+            vertex_tube[tid] = -2  # not queried
+            if slaved[tid + 1] != 0:
+                for j in range(chord_points):
+                    segment_plane[sp + j] = wp.vec4(0.0)
+                return
+        else:
+            lb, far = known_far(vertex_known[tid], p, lip)
+            if use_known != 0 and far:
+                clear_a = lb
+                vertex_tube[tid] = -2
             else:
-                hit = wp.vec4(0.0)
-                if wp.static(track):
-                    hit, k_a = wall_hit(walls, g, p)
-                    vertex_tube[tid] = k_a
-                else:
-                    hit = wall_distance(walls, g, p, radius)
-                clear_a = -(hit[3] + radius)
+                hit, k_a = wall_hit(walls, g, p)
+                vertex_tube[tid] = k_a
+                clear_a = clearance(walls, hit, radius)
+                vertex_known[tid] = wp.vec4(p[0], p[1], p[2], clear_a)
                 if hit[3] + radius > -CONTACT_RANGE:
                     vertex_plane[tid] = plane_for(hit, p, radius, vertex_plane[tid],
                                                   has_vertex_plane)
                     if hit[3] + radius > -CONTACT_SKIN and refresh == 0:  # refresh 0: new plane
                         contact_normal[tid] = wp.vec3(hit[0], hit[1], hit[2])
-            b = x_start[tid + 1]
-            seg = wp.length(b - p)
-            m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
-            # the midpoint first (point m / 2), then the others, each only if the clearances of
-            # the midpoint and of end a, less its distance from them (x 1.1: the tube distance is
-            # about 1-Lipschitz), do not already put it CONTACT_RANGE inside
-            clear_mid = float(0.0)
-            for k in range(m):
-                j = (k + m / 2) % m
-                t = float(j + 1) / float(m + 1)
-                if k > 0 and (clear_mid - 1.1 * wp.abs(t - 0.5) * seg > CONTACT_RANGE
-                              or clear_a - 1.1 * t * seg > CONTACT_RANGE):
-                    continue
-                q = p + t * (b - p)
-                hit = wp.vec4(0.0)
-                if wp.static(track):
-                    hit, k_q = wall_hit(walls, g, q)
-                    if k == 0:
-                        mid_tube[tid] = k_q
-                else:
-                    hit = wall_distance(walls, g, q, radius)
+        b = x_start[tid + 1]
+        seg = wp.length(b - p)
+        m = chord_count(u[tid + 1] - u[tid], chord_spacing, chord_points)
+        # the midpoint first (point m / 2), then the others, each only if the clearances of
+        # the midpoint and of end a, less lipschitz times its distance from them, do not
+        # already put it CONTACT_RANGE inside
+        clear_mid = float(0.0)
+        for k in range(m):
+            j = (k + m / 2) % m
+            t = float(j + 1) / float(m + 1)
+            if k > 0 and (clear_mid - lip * wp.abs(t - 0.5) * seg > CONTACT_RANGE
+                          or clear_a - lip * t * seg > CONTACT_RANGE):
+                continue
+            q = p + t * (b - p)
+            lb_q, far_q = known_far(segment_known[sp + j], q, lip)
+            if use_known != 0 and far_q:
                 if k == 0:
-                    clear_mid = -(hit[3] + radius)
-                if hit[3] + radius > -CONTACT_RANGE:
-                    segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
-                                                      has_plane(segment_plane[sp + j]))
-
-    return wp.kernel(find_contacts,
-                     name="find_contacts_tubes" if track else "find_contacts")
-
-
-find_contacts = _find_contacts_kernel(False)
-find_contacts_tubes = _find_contacts_kernel(True)
+                    clear_mid = lb_q
+                    mid_tube[tid] = -2
+                continue
+            hit, k_q = wall_hit(walls, g, q)
+            c_q = clearance(walls, hit, radius)
+            segment_known[sp + j] = wp.vec4(q[0], q[1], q[2], c_q)
+            if k == 0:
+                mid_tube[tid] = k_q
+                clear_mid = c_q
+            if hit[3] + radius > -CONTACT_RANGE:
+                segment_plane[sp + j] = plane_for(hit, q, radius, segment_plane[sp + j],
+                                                  has_plane(segment_plane[sp + j]))
 
 
 @wp.func
@@ -416,7 +434,7 @@ def find_creases(
     corner of a junction or of a sharp bend, where evenly spaced points miss the corner (a
     catheter segment of 4 mm had its ends and midpoint inside and a point at a quarter 0.57
     mm beyond the wall, eighth-session soak). The tubes nearest to the ends and the midpoint
-    come from find_contacts_tubes (-2: not queried there, looked up here). A kernel of its
+    come from find_contacts (-2: not queried there, looked up here). A kernel of its
     own: with this code inside find_contacts, the CPU build's find_contacts ran ~25% slower
     even with the crease points off; a segment shorter than 4 CONTACT_RANGE whose ends and
     midpoint all lack planes is skipped."""
@@ -454,15 +472,18 @@ def find_creases(
         crease_plane[tid] = wp.vec4(0.0)
         return
     k_mid = mid_tube[tid]
+    if k_mid == -2:  # not queried by find_contacts (known to be far from the wall)
+        hit_m, k_m2 = wall_hit(walls, g, 0.5 * (a + b))
+        k_mid = k_m2
     if k_mid < 0:  # deep inside
         crease_plane[tid] = wp.vec4(0.0)
         return
     k_a = vertex_tube[tid]
-    if k_a == -2:  # not queried by find_contacts (carried)
+    if k_a == -2:  # not queried by find_contacts (carried, or known to be far)
         hit_a, k_a2 = wall_hit(walls, g, a)
         k_a = k_a2
     k_b = vertex_tube[tid + 1]
-    if k_b == -2:  # carried, or the proximal end
+    if k_b == -2:  # carried, known to be far, or the proximal end
         hit_b, k_b2 = wall_hit(walls, g, b)
         k_b = k_b2
     crease_point(walls, g, tid, a, b, k_a, k_mid, k_b, radius, crease_plane, crease_t)

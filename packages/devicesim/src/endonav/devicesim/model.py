@@ -89,6 +89,16 @@ class State:
             wp.copy(getattr(self, name), getattr(other, name))
 
 
+def lipschitz_bound(tubes) -> float:
+    """How fast the signed distance to a union of tubes can change per mm, at least 1.1: the
+    gradient of one tube's distance has norm sqrt(1 + s^2) where its radius changes by s per mm
+    of axis (1.165 for the Slicer patient, whose steepest tube has s = 0.59), and a minimum of
+    functions changes no faster than the fastest of them."""
+    length = np.maximum(np.linalg.norm(tubes.p1 - tubes.p0, axis=1), 1e-9)
+    slope = np.abs(tubes.r1 - tubes.r0) / length
+    return max(1.1, float(np.sqrt(1.0 + slope.max() ** 2))) if len(slope) else 1.1
+
+
 @dataclass
 class Model:
     """Static description: devices, vasculatures and which environment holds which."""
@@ -322,6 +332,8 @@ class ModelBuilder:
             walls.cell_count = zi
             walls.items = zi
         walls.friction = self.friction
+        walls.deep_margin = float(margin)
+        walls.lipschitz = f32([lipschitz_bound(t) for t in self.vasculatures] or [1.1])
 
         points = np.array([p for p, _ in self.env_free], dtype=np.float32)
         frames = np.array([frame_for_direction(dd) for _, dd in self.env_free], np.float32)

@@ -122,6 +122,10 @@ class SolverConfig:
     # the point between where the two tubes are equally far (contact_kernels.find_creases):
     # evenly spaced chord points miss the inner corner of a junction or a sharp bend
     crease_points: bool = True
+    # skip the wall query of a point whose last query, less lipschitz times the distance it
+    # has moved since, still puts it beyond CONTACT_RANGE (contact_kernels.find_contacts):
+    # the same planes for about half the queries of a navigating pair
+    known_clearance: bool = True
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
@@ -242,10 +246,14 @@ class SolverCosseratDirect:
             self._segment_plane = wp.zeros(nv * self.config.chord_points, dtype=wp.vec4)
             self._crease_plane = wp.zeros(nv, dtype=wp.vec4)  # one crease point per segment
             self._crease_t = wp.zeros(nv, dtype=float)
-            # nearest tube of each vertex and midpoint (find_contacts_tubes -> find_creases;
-            # -2: not queried)
+            # nearest tube of each vertex and midpoint (find_contacts -> find_creases; -2: not
+            # queried)
             self._vertex_tube = wp.full(nv, -2, dtype=wp.int32)
-            self._mid_tube = wp.full(nv, -1, dtype=wp.int32)
+            self._mid_tube = wp.full(nv, -2, dtype=wp.int32)
+            # the last query of each vertex and chord point: (position, clearance there);
+            # clearance 0 (nothing known) to begin with (SolverConfig.known_clearance)
+            self._vertex_known = wp.zeros(nv, dtype=wp.vec4)
+            self._segment_known = wp.zeros(nv * self.config.chord_points, dtype=wp.vec4)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
         self._rods = None  # (arrays, RodArrays) of the last solve (_rod_arrays)
         cfg = self.config
@@ -408,11 +416,12 @@ class SolverCosseratDirect:
         m = self.model
         n_vert, dev = m.n_envs * m.vertices_per_env, m.device
         crease = self.config.crease_points
-        launch(ck.find_contacts_tubes if crease else ck.find_contacts, n_vert, device=dev,
-               inputs=[m.layout, m.dev, m.walls, s.fault, x, self._vertex_plane,
-                       self._segment_plane, self._contact_normal, refresh, self._moved,
-                       self._slaved, s.material_coords, self.config.chord_points,
-                       self.config.chord_spacing, self._vertex_tube, self._mid_tube])
+        launch(ck.find_contacts, n_vert, device=dev, inputs=[
+            m.layout, m.dev, m.walls, s.fault, x, self._vertex_plane, self._segment_plane,
+            self._contact_normal, refresh, self._moved, self._slaved, s.material_coords,
+            self.config.chord_points, self.config.chord_spacing, self._vertex_tube,
+            self._mid_tube, int(self.config.known_clearance), self._vertex_known,
+            self._segment_known])
         if crease:
             launch(ck.find_creases, n_vert, device=dev, inputs=[
                 m.layout, m.dev, m.walls, s.fault, x, refresh, self._moved, self._slaved,
