@@ -18,6 +18,7 @@ from endonav.devicesim import (
     device,
     reset_envs,
 )
+from endonav.devicesim import contact_kernels as ck
 from endonav.devicesim import rod_kernels as rk
 from endonav.devicesim.solver import CONTROL_DT
 
@@ -62,6 +63,74 @@ def test_grid_query_matches_brute_force_distance():
     deep = inside_grid & (grid.cell_count[np.clip(flat, 0, len(grid.cell_count) - 1)] == -1)
     assert np.all(sd[deep] < -1.0)
 
+
+
+@wp.kernel
+def _query_walls(walls: ck.Walls, pts: wp.array(dtype=wp.vec3), hit: wp.array(dtype=wp.vec4),
+                 nearest: wp.array(dtype=wp.int32)):
+    i = wp.tid()
+    h, k = ck.wall_hit(walls, 0, pts[i])
+    hit[i] = h
+    nearest[i] = k
+
+
+def test_the_wall_query_stops_early_and_still_finds_the_nearest_tube():
+    """Each cell lists its tubes in increasing order of their distance at the cell's centre
+    (``item_sd``), and wall_hit stops at the first whose bound (that distance less lipschitz
+    times the point's distance from the centre) exceeds the best so far. Over 6000 random
+    points of the Y tree near its wall the query returns the brute-force distance and normal
+    (float32: 2e-5 mm) and a tube that is a nearest one, and the early stop skipped about
+    half of the listed tubes (an exact count from NumPy, same rule: 13,737 of 27,775)."""
+    tubes = y_tree()
+    grid = build_grid(tubes, margin=1.0, cell_size=2.0)
+    starts = grid.cell_begin[grid.cell_count > 0]
+    ends = starts + grid.cell_count[grid.cell_count > 0]
+    for a, b in zip(starts, ends, strict=True):
+        assert np.all(np.diff(grid.item_sd[a:b]) >= 0)
+    b = ModelBuilder([GUIDEWIRE_0035])
+    b.add_envs([b.add_vasculature(tubes)])
+    model = b.finalize("cpu")
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([-5, -50, -8], [130, 60, 8], size=(40000, 3))
+    sd = tubes.signed_distance(pts)
+    pts = pts[np.abs(sd) < 1.5][:6000]
+    sd = sd[np.abs(sd) < 1.5][:6000]
+    hit, nearest = wp.zeros(len(pts), dtype=wp.vec4), wp.zeros(len(pts), dtype=wp.int32)
+    wp.launch(_query_walls, len(pts), inputs=[model.walls, wp.array(pts.astype(np.float32),
+                                                                     dtype=wp.vec3), hit,
+                                               nearest])
+    hit, nearest = hit.numpy(), nearest.numpy()
+    assert np.abs(hit[:, 3] - sd).max() < 2e-5
+    from endonav.devicesim.vessels import _tube_sd
+
+    own = _tube_sd(pts, tubes.p0[nearest], tubes.p1[nearest], tubes.r0[nearest], tubes.r1[nearest])
+    assert np.abs(own - sd).max() < 2e-5  # the tube returned is a nearest one
+    eps = 1e-3
+    step = (pts[:1] + eps * hit[:1, :3].astype(np.float64))
+    assert tubes.signed_distance(step)[0] - sd[0] == pytest.approx(eps, rel=1e-2)  # the normal
+    # the tubes the early stop looked at, counted with the kernel's rule in NumPy
+    h = grid.cell_size
+    cell = np.floor((pts - grid.origin) / h).astype(int)
+    flat = (cell[:, 0] * grid.dims[1] + cell[:, 1]) * grid.dims[2] + cell[:, 2]
+    lip = float(model.walls.lipschitz.numpy()[0])
+    listed = looked = 0
+    for i, c in enumerate(flat):
+        n = grid.cell_count[c]
+        if n <= 0:
+            continue
+        reach = lip * np.linalg.norm(pts[i] - (grid.origin + (cell[i] + 0.5) * h)) + 1e-3
+        items = grid.items[grid.cell_begin[c]:grid.cell_begin[c] + n]
+        d = _tube_sd(pts[i], tubes.p0[items], tubes.p1[items], tubes.r0[items], tubes.r1[items])
+        best = np.inf
+        for m in range(n):
+            if grid.item_sd[grid.cell_begin[c] + m] - reach > best:
+                break
+            best = min(best, d[m])
+            looked += 1
+        assert best == pytest.approx(d.min(), abs=1e-9)
+        listed += n
+    print("looked at", looked, "of", listed, "listed tubes")
+    assert looked < 0.7 * listed, (looked, listed)
 
 def push(model, steps, speed=40.0, rotation=0.0, config=None):
     state = model.state()

@@ -46,9 +46,11 @@ class Walls:
     grid_cell_size: wp.array(dtype=float)
     grid_cell_start: wp.array(dtype=wp.int32)  # offset of the vasculature's cells
     grid_item_start: wp.array(dtype=wp.int32)  # offset of the vasculature's items
-    cell_begin: wp.array(dtype=wp.int32)
-    cell_count: wp.array(dtype=wp.int32)
-    items: wp.array(dtype=wp.int32)
+    # per cell (count or DEEP_INSIDE, offset of its items): one load per query
+    cells: wp.array(dtype=wp.vec2i)
+    # per item (distance at its cell's centre, tube index as a float, exact below 2^24): a
+    # cell's items are contiguous and sorted by the former
+    items: wp.array(dtype=wp.vec2)
     friction: float
     # mm: a point in a DEEP_INSIDE cell is at least this far inside the wall (the grid's margin)
     deep_margin: float
@@ -90,7 +92,8 @@ def wall_hit(walls: Walls, g: int, p: wp.vec3):
     """(vec4 hit, nearest tube) of point p in vasculature g: the signed distance to the union
     of its tubes with the outward normal, and the index of the nearest tube (-1 where the
     point's grid cell is known to be deep inside: sd = -1e9 then). The grid walk compares
-    distances only (tube_sd); the normal is that of the nearest tube, computed once."""
+    distances only (tube_sd), in the cell's order, and stops where no later item can be nearer;
+    the normal is that of the nearest tube, computed once."""
     origin = walls.grid_origin[g]
     h = walls.grid_cell_size[g]
     dims = walls.grid_dims[g]
@@ -103,16 +106,25 @@ def wall_hit(walls: Walls, g: int, p: wp.vec3):
     scan = True
     if ci >= 0 and cj >= 0 and ck >= 0 and ci < dims[0] and cj < dims[1] and ck < dims[2]:
         cell = walls.grid_cell_start[g] + (ci * dims[1] + cj) * dims[2] + ck
-        count = walls.cell_count[cell]
+        cell_info = walls.cells[cell]
+        count = cell_info[0]
         if count == DEEP_INSIDE:
             return wp.vec4(0.0, 0.0, 0.0, -1.0e9), int(-1)
         if count > 0:
             scan = False
-            begin = walls.grid_item_start[g] + walls.cell_begin[cell]
+            begin = walls.grid_item_start[g] + cell_info[1]
+            centre = origin + h * wp.vec3(float(ci) + 0.5, float(cj) + 0.5, float(ck) + 0.5)
+            # an item's distance here is at least its distance at the centre less lipschitz
+            # times |p - centre| (1 um to spare for round-off); the items come in increasing
+            # order of the former, so the first whose bound exceeds the best ends the walk
+            reach = walls.lipschitz[g] * wp.length(p - centre) + 1.0e-3
             for m in range(count):
-                k = walls.tube_start[g] + walls.items[begin + m]
+                item = walls.items[begin + m]
+                if item[0] - reach > best:
+                    break
+                k = walls.tube_start[g] + int(item[1])
                 d = tube_sd(walls, k, p)
-                if d < best:
+                if d < best or (d == best and k < best_k):  # ties: the lowest index, as a scan
                     best = d
                     best_k = k
     if scan:
@@ -145,6 +157,17 @@ def tube_gap(walls: Walls, i: int, j: int, q: wp.vec3):
 
 
 @wp.func
+def tubes_cross(walls: Walls, i: int, j: int):
+    """Whether tubes i and j are distinct and their axes more than CREASE_ANGLE apart (only
+    such a pair can have a crease point between them)."""
+    if i < 0 or j < 0 or i == j:
+        return False
+    ei = walls.tube_p1[i] - walls.tube_p0[i]
+    ej = walls.tube_p1[j] - walls.tube_p0[j]
+    return wp.dot(ei, ej) <= CREASE_COS * wp.sqrt(wp.dot(ei, ei) * wp.dot(ej, ej))
+
+
+@wp.func
 def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: float,
                   t1: float, radius: float):
     """Where along the chord a + t (b - a), t0 <= t <= t1, tube i (the nearer at t0) and tube j
@@ -157,9 +180,7 @@ def tube_crossing(walls: Walls, i: int, j: int, a: wp.vec3, b: wp.vec3, t0: floa
     or where the tubes' axes are within CREASE_ANGLE of parallel (consecutive tubes of a
     smooth vessel: their crease is a sagitta the chord points cover, and skipping them halves
     the crease points' cost)."""
-    ei = walls.tube_p1[i] - walls.tube_p0[i]
-    ej = walls.tube_p1[j] - walls.tube_p0[j]
-    if wp.dot(ei, ej) > CREASE_COS * wp.sqrt(wp.dot(ei, ei) * wp.dot(ej, ej)):
+    if not tubes_cross(walls, i, j):
         return float(-1.0)  # nearly parallel: a shallow crease at most
     qa = a + t0 * (b - a)
     qb = a + t1 * (b - a)
@@ -486,7 +507,10 @@ def find_creases(
     if k_b == -2:  # carried, known to be far, or the proximal end
         hit_b, k_b2 = wall_hit(walls, g, b)
         k_b = k_b2
-    crease_point(walls, g, tid, a, b, k_a, k_mid, k_b, radius, crease_plane, crease_t)
+    if tubes_cross(walls, k_a, k_mid) or tubes_cross(walls, k_mid, k_b):
+        crease_point(walls, g, tid, a, b, k_a, k_mid, k_b, radius, crease_plane, crease_t)
+    else:  # (tested here: crease_point is not inlined, and most segments have no crease)
+        crease_plane[tid] = wp.vec4(0.0)
 
 
 @wp.func

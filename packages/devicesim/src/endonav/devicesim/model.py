@@ -310,10 +310,17 @@ class ModelBuilder:
             walls.grid_cell_size = f32([gr.cell_size for gr in grids])
             walls.grid_cell_start = i32(np.concatenate([[0], np.cumsum(cells)[:-1]]))
             walls.grid_item_start = i32(np.concatenate([[0], np.cumsum(nitems)[:-1]]))
-            walls.cell_begin = i32(np.concatenate([gr.cell_begin for gr in grids]))
-            walls.cell_count = i32(np.concatenate([gr.cell_count for gr in grids]))
-            items = np.concatenate([gr.items for gr in grids])
-            walls.items = i32(items if len(items) else np.zeros(1))
+            walls.cells = wp.array(np.stack([np.concatenate([gr.cell_count for gr in grids]),
+                                             np.concatenate([gr.cell_begin for gr in grids])],
+                                            axis=1).astype(np.int32), dtype=wp.vec2i,
+                                   device=device)
+            items = np.concatenate([np.stack([gr.item_sd, gr.items.astype(np.float32)], axis=1)
+                                    for gr in grids])
+            if max(counts) >= 2 ** 24:
+                raise ValueError(f"ModelBuilder: a vasculature of {max(counts)} tubes; the wall "
+                                 "grid indexes at most 2^24 (float32 items)")
+            walls.items = wp.array(items if len(items) else np.zeros((1, 2), np.float32),
+                                   dtype=wp.vec2, device=device)
         else:
             zf = f32(np.zeros(1))
             zi = i32(np.zeros(1))
@@ -328,9 +335,8 @@ class ModelBuilder:
             walls.grid_cell_size = f32(np.ones(1))
             walls.grid_cell_start = zi
             walls.grid_item_start = zi
-            walls.cell_begin = zi
-            walls.cell_count = zi
-            walls.items = zi
+            walls.cells = wp.zeros(1, dtype=wp.vec2i, device=device)
+            walls.items = wp.zeros(1, dtype=wp.vec2, device=device)
         walls.friction = self.friction
         walls.deep_margin = float(margin)
         walls.lipschitz = f32([lipschitz_bound(t) for t in self.vasculatures] or [1.1])

@@ -8,8 +8,10 @@ minimum over tubes, so bifurcations are respected without special cases.
 
 Per vasculature a uniform grid stores, for every cell near the wall, the few tubes that can be
 the nearest one anywhere in that cell (a tube is kept if its distance at the cell centre is
-within a cell diagonal of the best one: the distance is 1-Lipschitz). Cells deep inside the
-lumen are marked so that a query there costs one lookup. The cost of a query therefore does not
+within a cell diagonal of the best one: the distance is 1-Lipschitz), in increasing order of
+their distance at the centre, so that a query stops at the first one that cannot be nearer than
+the best so far (contact_kernels.wall_hit). Cells deep inside the lumen are marked so that a
+query there costs one lookup. The cost of a query therefore does not
 grow with the size of the tree. Points outside the grid, or in cells with no tube near (a
 vertex that escaped), fall back to a scan of that vasculature's tubes.
 """
@@ -127,6 +129,9 @@ class TubeGrid:
     cell_begin: np.ndarray  # (ncells,) int32, into items
     cell_count: np.ndarray  # (ncells,) int32, DEEP_INSIDE, 0 (no tube near) or a count
     items: np.ndarray  # (nitems,) int32 tube indices (local to the vasculature)
+    # (nitems,) float32: each item's signed distance at its cell's centre; a cell's items are
+    # in increasing order of it, so a query can stop at the first that cannot be nearer
+    item_sd: np.ndarray
 
 
 def build_grid(tubes: TubeSet, margin: float, cell_size: float = 2.0,
@@ -165,19 +170,21 @@ def build_grid(tubes: TubeSet, margin: float, cell_size: float = 2.0,
         np.minimum.at(best, flat, sd)
     # pass 2: keep tubes that can be the nearest somewhere in the cell, for cells near the wall
     near_wall = best + half_diag >= -margin
-    pairs_cell, pairs_tube = [], []
+    pairs_cell, pairs_tube, pairs_sd = [], [], []
     for k in range(tubes.n_segments):
         flat, sd = cells_of(k)
         keep = (sd <= best[flat] + 2 * half_diag) & near_wall[flat] & (sd - half_diag <= reach)
         pairs_cell.append(flat[keep])
         pairs_tube.append(np.full(int(keep.sum()), k, dtype=np.int64))
+        pairs_sd.append(sd[keep])
     pc = np.concatenate(pairs_cell)
     pt = np.concatenate(pairs_tube)
-    order = np.lexsort((pt, pc))
-    pc, pt = pc[order], pt[order]
+    psd = np.concatenate(pairs_sd)
+    order = np.lexsort((pt, psd, pc))  # by cell, then distance at the cell's centre
+    pc, pt, psd = pc[order], pt[order], psd[order]
     count = np.bincount(pc, minlength=ncells).astype(np.int32)
     begin = np.zeros(ncells, dtype=np.int64)
     begin[1:] = np.cumsum(count)[:-1]
     count[np.isfinite(best) & ~near_wall] = DEEP_INSIDE
     return TubeGrid(origin, h, dims.astype(np.int32), begin.astype(np.int32), count,
-                    pt.astype(np.int32))
+                    pt.astype(np.int32), psd.astype(np.float32))
