@@ -103,3 +103,26 @@ def test_each_rod_solve_phase_launches_exactly_its_rods():
         out = wp.zeros(len(rods), dtype=wp.vec2i, device="cpu")
         wp.launch(_phase_rods_of, len(rods), inputs=[layout, params, phase, out], device="cpu")
         assert [tuple(int(v) for v in r) for r in out.numpy()] == rods
+
+
+@wp.kernel
+def _active_rows(params: rk.Params, slaved: wp.array(dtype=wp.int32), d: int, n: int,
+                 out: wp.array(dtype=wp.int32)):
+    out[0] = rk.active_rows(params, slaved, d, 0, n)
+
+
+def test_the_inner_devices_solve_stops_after_its_last_free_vertex():
+    """``active_rows``: the Thomas solve of a coaxial pair's inner device covers rows 0..f, f
+    its last vertex not carried inside the outer one (row j couples vertices j, j+1 and
+    frames j, j+1, so every row past f is immobile and decoupled); every row of any other
+    device. Patterns of 7 vertices (6 rows), 1 = carried."""
+    params = rk.Params()
+    params.coax_inner = 0
+    cases = [([0, 0, 0, 1, 1, 1, 1], 0, 3), ([0] * 7, 0, 6), ([1] * 7, 0, 0),
+             ([0, 1, 1, 0, 1, 1, 1], 0, 4), ([0, 0, 0, 0, 0, 0, 1], 0, 6),
+             ([0, 0, 0, 1, 1, 1, 1], 1, 6)]
+    for pattern, d, rows in cases:
+        out = wp.zeros(1, dtype=wp.int32)
+        wp.launch(_active_rows, 1, inputs=[params, wp.array(pattern, dtype=wp.int32), d, 7,
+                                           out])
+        assert int(out.numpy()[0]) == rows, (pattern, d)

@@ -451,26 +451,26 @@ STATE_FIELDS = ("positions", "velocities", "orientations", "angular_velocities",
 
 @pytest.mark.parametrize("case", ["soft_hold", "defaults", "damped"])
 def test_parallel_cyclic_reduction_solves_the_same_rods_as_the_thomas_algorithm(case):
-    """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks"
-    (parallel assembly and update around a serial elimination), "twisted" (the same
-    elimination assembling as it goes) and "thomas" (one thread per rod) solve the same
-    block-tridiagonal systems: along the Thomas trajectory of wire + catheter pushed and turned
-    round the bend tube (100 substeps, 5 control steps), every solver starts each substep from
-    the same state and ends it within float32 round-off (positions ~100 mm: 1 ulp = 7.6e-6
-    mm), with the same contacts and no fault. Blocks and twisted: 1 ulp in positions and
-    quaternions (bounds 2e-5 mm, 1e-6), the same contact flags. PCR: "soft_hold", the wire
-    held at the wall like the catheter (0.9), and "damped", max_step 0.02 mm (it binds: the
-    rods end 1.6 mm from where they do without), measured 1.5e-5 mm / 7.8e-6 (bounds 1e-4,
-    1e-4), the same contacts; "defaults", the wire's stiff hold (0.999), where PCR's
-    eliminations lose more digits: 7.2e-4 mm / 6.3e-3 (bounds 1e-3, 1e-2) and one vertex of
-    560 on the other side of the 0.02 mm contact skin in one substep (bound 1). (Compared
-    after 5 whole steps instead, the trajectories part by up to 0.24 mm from PCR's round-off: a
-    segment-length limit or a damped step that binds in one and not the other turns a 1e-4 mm
-    difference into 0.1 mm in a substep.) The crease points are off here: which two tubes a
-    segment's crease lies between is a discrete choice (the nearest tube at its ends and
-    midpoint), so a 1 ulp difference can move the crease point along the segment and, where
-    it binds, turn round-off into 4e-4 mm in a substep; that is the contact's, not the rod
-    solvers'."""
+    """SolverConfig.rod_solver = "pcr" (one thread per segment, rod_parallel.py), "blocks" (parallel
+    assembly and update around a serial elimination), "twisted" (the same elimination assembling
+    as it goes) and "thomas" (one thread per rod) solve the same block-tridiagonal systems
+    (Thomas only the wire's rows up to its last free vertex, rk.active_rows; the others all
+    119): along the Thomas trajectory of wire + catheter pushed and turned round the bend tube
+    (100 substeps, 5 control steps), every solver starts each substep from the same state and
+    ends it within float32 round-off (positions ~100 mm: 1 ulp = 7.6e-6 mm), with the same
+    contacts and no fault. Blocks and twisted: 1 ulp in positions and quaternions (bounds 2e-5
+    mm, 1e-6), the same contact flags. PCR: "soft_hold", the wire held at the wall like the
+    catheter (0.9), and "damped", max_step 0.02 mm (it binds: the rods end 1.6 mm from where
+    they do without), measured 1.5e-5 mm / 7.8e-6 (bounds 1e-4, 1e-4), the same contacts;
+    "defaults", the wire's stiff hold (0.999), where PCR's eliminations lose more digits: 7.2e-4
+    mm / 6.3e-3 (bounds 1e-3, 1e-2) and one vertex of 560 on the other side of the 0.02 mm
+    contact skin in one substep (bound 1). (Compared after 5 whole steps instead, the
+    trajectories part by up to 0.24 mm from PCR's round-off: a segment-length limit or a damped
+    step that binds in one and not the other turns a 1e-4 mm difference into 0.1 mm in a
+    substep.) The crease points are off here: which two tubes a segment's crease lies between is
+    a discrete choice (the nearest tube at its ends and midpoint), so a 1 ulp difference can
+    move the crease point along the segment and, where it binds, turn round-off into 4e-4 mm in
+    a substep; that is the contact's, not the rod solvers'."""
     kw = {"soft_hold": {"inner_contact_filter": None, "max_step": 0.0}, "defaults": {},
           "damped": {"inner_contact_filter": None, "max_step": 0.02}}[case]
     sims = {mode: pair_in_bend(SolverConfig(rod_solver=mode, crease_points=False, **kw))

@@ -898,6 +898,27 @@ def rod_step_scale(dev: Devices, d: int, params: Params, u: wp.array(dtype=float
     return D1
 
 
+@wp.func
+def active_rows(params: Params, slaved: wp.array(dtype=wp.int32), d: int, vb: int, n: int):
+    """How many leading rows of rod d's system can move anything: all n - 1, except for the
+    inner device of a coaxial pair, whose part carried inside the outer one (slaved vertices,
+    and the segments between them, have no mobility) ends in rows that touch only immobile
+    vertices and frames. Row j couples x_j, x_j+1, theta_j and theta_j+1, so every row past the
+    last free vertex f is immobile and decoupled (its coupling to row f is exactly zero):
+    solving rows 0..f alone gives the same dlambda there, bit for bit, and the wire's solve
+    shrinks to its free part (a navigating pair's: tens of rows of 119)."""
+    ns = n - 1
+    if d != params.coax_inner:
+        return ns
+    last_free = int(-1)
+    for k in range(n):
+        i = n - 1 - k
+        if slaved[vb + i] == 0:
+            last_free = i
+            break
+    return wp.min(last_free + 1, ns)
+
+
 def _solve_rods_kernel(split: bool):
     """``solve_rods`` (split False) or ``solve_rods_split`` (True) as its own kernel: a flag
     known at compile time leaves the other path's registers out (sm_90 stack frame 192 bytes
@@ -922,7 +943,9 @@ def _solve_rods_kernel(split: bool):
         phase_rod). With ``split`` the rows' Jacobian pieces go to ``jac`` and the kernel ends
         with dlambda in ``scratch_y``: the update is then applied one thread per segment
         (rod_parallel.step_scales, apply_updates; SolverConfig.thomas_apply), taking the apply
-        loop off the rod's serial chain. Same numbers either way."""
+        loop off the rod's serial chain. Same numbers either way. The inner device of a
+        coaxial pair solves only its rows up to its last free vertex (active_rows; the rest
+        get dlambda 0: they move nothing either way)."""
         e, d = phase_rod(layout, params, wp.tid(), phase)
         if fault[e] != 0:
             return
@@ -936,9 +959,10 @@ def _solve_rods_kernel(split: bool):
         pin_q, l_in, l_out, shape, inner_shape = rod_context(layout, params, insertion_frame,
                                                              rotation, inserted, tip_shape, e, rod)
 
+        rows = active_rows(params, slaved, d, vb, n)
         p_prev = wp.spatial_matrixd()  # U_{j-1}^T G_{j-1}
         v_prev = wp.spatial_vectord()  # U_{j-1}^T y_{j-1}
-        for j in range(ns):
+        for j in range(rows):
             # row j's Jacobians are computed again here rather than carried from the row before,
             # and the coupling only once S^-1 is formed: with the Schur corrections formed one
             # step early (eliminate_with) that took this kernel's stack frame on sm_90 (spilled
@@ -957,13 +981,16 @@ def _solve_rods_kernel(split: bool):
             scratch_y[sb + j] = y_j
             if wp.static(split):
                 store_jacobian(cur, sb + j, jac)
+        for j in range(rows, ns):  # immobile rows: no update (the step scale and apply read 0)
+            scratch_y[sb + j] = wp.spatial_vectord()
         # back substitution: dlambda_j = y_j - G_j dlambda_{j+1}
-        dl_next = scratch_y[sb + ns - 1]
-        for jj in range(ns - 1):
-            j = ns - 2 - jj
-            dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
-            scratch_y[sb + j] = dl
-            dl_next = dl
+        if rows > 0:
+            dl_next = scratch_y[sb + rows - 1]
+            for jj in range(rows - 1):
+                j = rows - 2 - jj
+                dl = scratch_y[sb + j] - scratch_g[sb + j] * dl_next
+                scratch_y[sb + j] = dl
+                dl_next = dl
         if wp.static(split):
             return
         scale = rod_step_scale(dev, d, params, u, contact_normal, slaved, vb, sb, n, l_in, l_out,
@@ -973,7 +1000,7 @@ def _solve_rods_kernel(split: bool):
         dlb_prev = wp.vec3d()
         dls_prev = wp.vec3d()
         inv_l_prev = D0
-        for j in range(ns):
+        for j in range(rows):
             bj = block_jacobian(dev, d, params, x, q, u, vb, sb, j, n, pin_q, l_in, l_out,
                                 shape, inner_shape, laid_rest)
             dl = scale * scratch_y[sb + j]
