@@ -868,8 +868,8 @@ def test_the_lipschitz_bound_holds_for_a_tapering_tube_and_is_nearly_reached():
     """``lipschitz_bound``: a cone whose radius falls 3 -> 1 mm over 4 mm of axis (s = 0.5)
     gives sqrt(1.25); over 2000 random pairs of points near it the signed distance changes by
     at most that times their distance, and within 1% of it for some pair (a bound, not a
-    guess); a cylinder gives the floor of 1.1."""
-    from endonav.devicesim.model import lipschitz_bound
+    guess); a cylinder gives the floor of 1.1 (the grid's own slack, taper_lipschitz, 1)."""
+    from endonav.devicesim.vessels import lipschitz_bound, taper_lipschitz
 
     cone = TubeSet.from_polyline(np.array([[0.0, 0, 0], [4.0, 0, 0]]), np.array([3.0, 1.0]))
     bound = lipschitz_bound(cone)
@@ -882,7 +882,7 @@ def test_the_lipschitz_bound_holds_for_a_tapering_tube_and_is_nearly_reached():
     assert rate.max() <= bound * (1 + 1e-6)
     assert rate.max() > 0.99 * bound
     straight = TubeSet.from_polyline(np.array([[0.0, 0, 0], [9.0, 0, 0]]), np.full(2, 2.0))
-    assert lipschitz_bound(straight) == 1.1
+    assert lipschitz_bound(straight) == 1.1 and taper_lipschitz(straight) == 1.0
 
 
 def test_a_chord_point_next_to_a_deep_midpoint_is_still_queried():

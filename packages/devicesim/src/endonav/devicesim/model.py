@@ -16,7 +16,7 @@ import warp as wp
 from endonav.devicesim.contact_kernels import Walls
 from endonav.devicesim.devices import MAX_TIP_ARCS, DeviceSpec
 from endonav.devicesim.rod_kernels import Devices, Layout
-from endonav.devicesim.vessels import TubeGrid, TubeSet, build_grid
+from endonav.devicesim.vessels import TubeGrid, TubeSet, build_grid, lipschitz_bound
 
 
 def frame_for_direction(direction: np.ndarray) -> np.ndarray:
@@ -87,16 +87,6 @@ class State:
                      "material_coords", "inserted_length", "rotation", "fault", "tip_shape",
                      "laid_rest"):
             wp.copy(getattr(self, name), getattr(other, name))
-
-
-def lipschitz_bound(tubes) -> float:
-    """How fast the signed distance to a union of tubes can change per mm, at least 1.1: the
-    gradient of one tube's distance has norm sqrt(1 + s^2) where its radius changes by s per mm
-    of axis (1.165 for the Slicer patient, whose steepest tube has s = 0.59), and a minimum of
-    functions changes no faster than the fastest of them."""
-    length = np.maximum(np.linalg.norm(tubes.p1 - tubes.p0, axis=1), 1e-9)
-    slope = np.abs(tubes.r1 - tubes.r0) / length
-    return max(1.1, float(np.sqrt(1.0 + slope.max() ** 2))) if len(slope) else 1.1
 
 
 @dataclass

@@ -134,6 +134,23 @@ class TubeGrid:
     item_sd: np.ndarray
 
 
+def taper_lipschitz(tubes: TubeSet) -> float:
+    """How fast the signed distance to the union of ``tubes`` can change per mm: the gradient
+    of one tube's distance has norm sqrt(1 + s^2) where its radius changes by s per mm of axis
+    (1.165 for the Slicer patient, whose steepest tube has s = 0.59; about 1.006 for the
+    synthetic ones), and a minimum of functions changes no faster than the fastest of them."""
+    if tubes.n_segments == 0:
+        return 1.0
+    length = np.maximum(np.linalg.norm(tubes.p1 - tubes.p0, axis=1), 1e-9)
+    slope = np.abs(tubes.r1 - tubes.r0) / length
+    return float(np.sqrt(1.0 + slope.max() ** 2))
+
+
+def lipschitz_bound(tubes: TubeSet) -> float:
+    """taper_lipschitz, at least 1.1: the bound the contact kernels use (``Walls.lipschitz``)."""
+    return max(1.1, taper_lipschitz(tubes))
+
+
 def build_grid(tubes: TubeSet, margin: float, cell_size: float = 2.0,
                max_cells: int = 4_000_000) -> TubeGrid:
     """Grid over the tubes' bounding box. ``margin``: the largest device radius plus slack."""
@@ -147,7 +164,9 @@ def build_grid(tubes: TubeSet, margin: float, cell_size: float = 2.0,
             break
         h *= 1.25
     ncells = int(np.prod(dims))
-    half_diag = 0.5 * np.sqrt(3.0) * h
+    # a point of the cell is at most half_diag from its centre, so its distance to a tube
+    # differs from the centre's by at most lip * half_diag
+    half_diag = 0.5 * np.sqrt(3.0) * h * taper_lipschitz(tubes)
     reach = half_diag + margin
     rmax = np.maximum(tubes.r0, tubes.r1)
     seg_lo = np.floor((np.minimum(tubes.p0, tubes.p1) - (rmax + reach)[:, None] - origin) / h)
