@@ -9,12 +9,14 @@ along the centerline path to a random point (the wire over 40-90% of the path, t
 10 mm behind it; a pool of ``--pool`` such starts is laid once and copied to all
 environments). Each environment then gets a fixed random action (translation uniform in
 [-40, 40] mm/s, rotation in [-180, 180] deg/s per device). One control step is 1/7.5 s with
-all substeps (SolverConfig defaults unless given), rod solves and contacts; on a GPU the
-whole step is one CUDA graph. Reported: control steps per second summed over environments,
+all substeps (SolverConfig defaults unless given), rod solves and contacts; the whole step is
+one graph (a CUDA graph on a GPU; on the CPU the Warp CPU graph that solver.step captures
+and replays). Reported: control steps per second summed over environments,
 GPU memory per environment, the fraction of environments flagged faulty at the end (a faulty
 environment is frozen and costs less, so a high fraction flatters the number), and with
 --kernels the time per kernel (Warp's CUDA timing of one step on a GPU; on the CPU the
-recorded launches of a step replayed one by one under a clock, mean of 10 steps).
+recorded launches of a step replayed one by one from Python under a clock, mean of 10 steps,
+each with the ~2.5 us of a Python launch that the CPU graph does not pay).
 """
 
 from __future__ import annotations
@@ -101,13 +103,17 @@ def build(n_envs, device, devices, patients, substeps, iterations, pool=64, seed
 
 def cpu_kernel_times(solver, state, control, steps: int = 10) -> dict:
     """Milliseconds per control step of each kernel on the CPU (where Warp launches run in the
-    calling thread): the solver's recorded launches of a step replayed one by one under a
-    clock, in their order, ``steps`` times, summed by kernel and averaged."""
-    solver.step(state, state, control)  # records the launches for these State and Control
-    _, _, _, cmds, last = solver._recorded
+    calling thread): a step's launches recorded (``record_cmd``) and replayed one by one under
+    a clock, in their order, ``steps`` times, summed by kernel and averaged. Each includes
+    Python's ~2.5 us per launch, which the solver's CPU graph does not pay."""
+    from endonav.devicesim.solver import CONTROL_DT
+
+    cmds: list = []
+    solver._launch_step(state, control, solver.params(CONTROL_DT / solver.config.substeps),
+                        lambda *a, **kw: cmds.append(wp.launch(*a, record_cmd=True, **kw)))
     per: dict = {}
     for _ in range(steps):
-        for cmd in [c for _ in range(solver.config.substeps) for c in cmds] + last:
+        for cmd in cmds:
             t = time.perf_counter()
             cmd.launch()
             key = cmd.kernel.key

@@ -424,24 +424,43 @@ def pair_in_bend(config=None):
     return model, state, control, SolverCosseratDirect(model, config)
 
 
-def test_cpu_replayed_launches_equal_direct_launches_bit_for_bit():
-    """On the CPU the solver records one substep's launches and replays them; the result is
-    the same, bit for bit, as launching every kernel anew (wire + catheter in the bend tube)."""
-    out = []
-    for replay in (True, False):
+def test_the_cpu_graph_steps_equal_direct_launches_bit_for_bit():
+    """On the CPU ``step`` captures a control step once as a Warp CPU graph and replays it;
+    ``capture_graph`` hands out such a graph, and a step issued inside a caller's own capture
+    goes into that graph. All three give the same state, bit for bit, as launching every
+    kernel anew from Python (wire + catheter in the bend tube, 3 control steps, the control
+    changed between steps through the same arrays)."""
+    out = {}
+    for mode in ("direct", "step", "capture_graph", "outer_capture"):
         model, state, control, solver = pair_in_bend()
-        for _ in range(3):
-            if replay:
+        p = solver.params((1.0 / 7.5) / solver.config.substeps)
+        graph = None  # every mode takes one step first (capture_graph's warm-up), a capture none
+        if mode == "direct":
+            solver._launch_step(state, control, p, wp.launch)
+        elif mode == "step":
+            solver.step(state, state, control)
+        elif mode == "capture_graph":
+            graph = solver.capture_graph(state, control)
+        else:
+            solver.step(state, state, control)
+            with wp.ScopedCapture(device="cpu") as capture:
+                solver.step(state, state, control)
+            graph = capture.graph
+        for k in range(3):
+            control.rotation_speed.assign(np.full(2, 0.5 * k, np.float32))
+            if mode == "direct":
+                solver._launch_step(state, control, p, wp.launch)
+            elif graph is None:
                 solver.step(state, state, control)
             else:
-                p = solver.params((1.0 / 7.5) / solver.config.substeps)
-                for _ in range(solver.config.substeps):
-                    solver._substep(state, control, p, wp.launch)
-                solver._check_stretch(state, wp.launch)
-        out.append([state.positions.numpy(), state.orientations.numpy(),
-                    state.inserted_length.numpy(), state.fault.numpy()])
-    for a, b in zip(*out, strict=True):
-        assert np.array_equal(a, b)
+                wp.capture_launch(graph)
+        out[mode] = [state.positions.numpy(), state.orientations.numpy(),
+                     state.inserted_length.numpy(), state.rotation.numpy(), state.fault.numpy()]
+    assert isinstance(solver._recorded[3], type(graph))  # the step's own CPU graph
+    for mode in ("step", "capture_graph", "outer_capture"):
+        for a, b in zip(out["direct"], out[mode], strict=True):
+            assert np.array_equal(a, b), mode
+    assert np.abs(out["direct"][3]).max() > 0  # the rotation did change
 
 
 STATE_FIELDS = ("positions", "velocities", "orientations", "angular_velocities",

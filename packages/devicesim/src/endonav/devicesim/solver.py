@@ -289,7 +289,7 @@ class SolverCosseratDirect:
                                    for t, kind in enumerate(kinds)) for k in range(2)]
         self._params_dt = None
         self._params = None
-        self._recorded = None  # CPU: (state, control, dt, a substep's launches, the step end's)
+        self._recorded = None  # CPU: (state, control, dt, the step's captured graph)
 
     def params(self, dt_sub: float) -> rk.Params:
         if self._params_dt != dt_sub:
@@ -325,27 +325,26 @@ class SolverCosseratDirect:
         m = self.model
         p = self.params(dt / self.config.substeps)
         s = state_out
-        if wp.get_device(m.device).is_cuda:
-            for _ in range(self.config.substeps):
-                self._substep(s, control, p, wp.launch)
-            self._check_stretch(s, wp.launch)
+        device = wp.get_device(m.device)
+        if device.is_cuda or device.is_capturing:  # (inside a caller's capture: its graph)
+            self._launch_step(s, control, p, wp.launch)
             return
-        # CPU: Warp's per-launch argument packing (~20 us) is most of a small batch's step, so
-        # one substep's launches are recorded once (for these State, Control and dt) and
-        # replayed; the kernels and their order are the same as on the GPU
+        # CPU: launching from Python costs ~2.5 us a kernel even with the arguments packed
+        # (recorded launches, until the tenth session), ~620 launches per step of a pair; so
+        # the step is captured once (for these State, Control and dt) as a Warp CPU graph,
+        # whose replay runs the same kernels in the same order from C++ (pair 1.3x)
         rec = self._recorded
         if rec is None or rec[0] is not s or rec[1] is not control or rec[2] != p.dt:
-            cmds, last = [], []
-            self._substep(s, control, p,
-                          lambda *a, **kw: cmds.append(wp.launch(*a, record_cmd=True, **kw)))
-            self._check_stretch(
-                s, lambda *a, **kw: last.append(wp.launch(*a, record_cmd=True, **kw)))
-            rec = self._recorded = (s, control, p.dt, cmds, last)
+            with wp.ScopedCapture(device=device) as capture:
+                self._launch_step(s, control, p, wp.launch)
+            rec = self._recorded = (s, control, p.dt, capture.graph)
+        wp.capture_launch(rec[3])
+
+    def _launch_step(self, s: State, control: Control, p, launch) -> None:
+        """Every launch of one control step, in order, through ``launch``."""
         for _ in range(self.config.substeps):
-            for cmd in rec[3]:
-                cmd.launch()
-        for cmd in rec[4]:
-            cmd.launch()
+            self._substep(s, control, p, launch)
+        self._check_stretch(s, launch)
 
     def _check_stretch(self, s: State, launch) -> None:
         """The end-of-step stretch check (``SolverConfig.max_stretch``)."""
@@ -514,10 +513,9 @@ class SolverCosseratDirect:
                        s.material_coords, s.positions, s.orientations, self._slaved])
 
     def capture_graph(self, state: State, control: Control, dt: float = CONTROL_DT):
-        """Record one in-place control step as a CUDA graph; replay with ``wp.capture_launch``."""
+        """Record one in-place control step as a graph (a CUDA graph, or on the CPU Warp's CPU
+        graph, which ``step`` also uses there); replay with ``wp.capture_launch``."""
         dev = wp.get_device(self.model.device)
-        if not dev.is_cuda:
-            raise RuntimeError("capture_graph needs a CUDA device; call step() on the CPU")
         self.step(state, state, control, dt)  # compile and warm up outside the capture
         with wp.ScopedCapture(device=dev) as capture:
             self.step(state, state, control, dt)
