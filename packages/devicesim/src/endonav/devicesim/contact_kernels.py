@@ -423,6 +423,16 @@ def crease_point(walls: Walls, g: int, tid: int, a: wp.vec3, b: wp.vec3, k_a: in
         crease_plane[tid] = wp.vec4(0.0)
 
 
+@wp.func
+def nearest_tube(walls: Walls, g: int, recorded: int, p: wp.vec3):
+    """The nearest tube find_contacts recorded for point p, or where it did not query p (-2:
+    carried, known to be far from the wall, or a proximal end) one looked up here."""
+    if recorded != -2:
+        return recorded
+    hit, k = wall_hit(walls, g, p)
+    return k
+
+
 @wp.kernel
 def find_creases(
     layout: Layout,
@@ -492,21 +502,12 @@ def find_creases(
             and not has_plane(vertex_plane[tid + 1]) and slaved[tid + 1] == 0):
         crease_plane[tid] = wp.vec4(0.0)
         return
-    k_mid = mid_tube[tid]
-    if k_mid == -2:  # not queried by find_contacts (known to be far from the wall)
-        hit_m, k_m2 = wall_hit(walls, g, 0.5 * (a + b))
-        k_mid = k_m2
+    k_mid = nearest_tube(walls, g, mid_tube[tid], 0.5 * (a + b))
     if k_mid < 0:  # deep inside
         crease_plane[tid] = wp.vec4(0.0)
         return
-    k_a = vertex_tube[tid]
-    if k_a == -2:  # not queried by find_contacts (carried, or known to be far)
-        hit_a, k_a2 = wall_hit(walls, g, a)
-        k_a = k_a2
-    k_b = vertex_tube[tid + 1]
-    if k_b == -2:  # carried, known to be far, or the proximal end
-        hit_b, k_b2 = wall_hit(walls, g, b)
-        k_b = k_b2
+    k_a = nearest_tube(walls, g, vertex_tube[tid], a)
+    k_b = nearest_tube(walls, g, vertex_tube[tid + 1], b)  # (-2 also at the proximal end)
     if tubes_cross(walls, k_a, k_mid) or tubes_cross(walls, k_mid, k_b):
         crease_point(walls, g, tid, a, b, k_a, k_mid, k_b, radius, crease_plane, crease_t)
     else:  # (tested here: crease_point is not inlined, and most segments have no crease)
