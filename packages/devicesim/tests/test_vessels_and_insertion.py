@@ -456,11 +456,38 @@ def test_the_cpu_graph_steps_equal_direct_launches_bit_for_bit():
                 wp.capture_launch(graph)
         out[mode] = [state.positions.numpy(), state.orientations.numpy(),
                      state.inserted_length.numpy(), state.rotation.numpy(), state.fault.numpy()]
-    assert isinstance(solver._recorded[3], type(graph))  # the step's own CPU graph
+    assert isinstance(solver._recorded[0][3], type(graph))  # the step's own CPU graph
     for mode in ("step", "capture_graph", "outer_capture"):
         for a, b in zip(out["direct"], out[mode], strict=True):
             assert np.array_equal(a, b), mode
     assert np.abs(out["direct"][3]).max() > 0  # the rotation did change
+
+
+def test_ping_ponging_two_states_replays_two_cpu_graphs(monkeypatch):
+    """Stepping state_in -> state_out between two States (Newton's double-buffer habit)
+    captures one CPU graph per State and then replays them: 6 steps, 2 captures, and the
+    state equals in-place stepping bit for bit."""
+    model, state, control, solver = pair_in_bend()
+    for _ in range(6):
+        solver.step(state, state, control)
+    ref = [state.positions.numpy(), state.orientations.numpy(), state.rotation.numpy()]
+    captures = []
+    real = wp.ScopedCapture
+
+    def counting(*args, **kwargs):
+        captures.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wp, "ScopedCapture", counting)
+    model, a, control, solver = pair_in_bend()
+    b = model.state()
+    for _ in range(3):
+        solver.step(a, b, control)
+        solver.step(b, a, control)
+    assert len(captures) == 2
+    got = [a.positions.numpy(), a.orientations.numpy(), a.rotation.numpy()]
+    for x, y in zip(ref, got, strict=True):
+        assert np.array_equal(x, y)
 
 
 STATE_FIELDS = ("positions", "velocities", "orientations", "angular_velocities",

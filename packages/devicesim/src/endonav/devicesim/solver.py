@@ -42,6 +42,7 @@ from endonav.devicesim import rod_parallel as rp
 from endonav.devicesim.model import Control, Model, State
 
 CONTROL_DT = 1.0 / 7.5  # paper: about 7.5 Hz control
+GRAPHS_KEPT = 4  # CPU step graphs kept per solver (one per State, Control and dt seen last)
 
 
 @dataclass(frozen=True)
@@ -289,7 +290,9 @@ class SolverCosseratDirect:
                                    for t, kind in enumerate(kinds)) for k in range(2)]
         self._params_dt = None
         self._params = None
-        self._recorded = None  # CPU: (state, control, dt, the step's captured graph)
+        # CPU: the step's captured graphs, newest first, as (state, control, dt, graph); a
+        # few are kept so that a caller ping-ponging two States replays rather than recaptures
+        self._recorded: list[tuple] = []
 
     def params(self, dt_sub: float) -> rk.Params:
         if self._params_dt != dt_sub:
@@ -332,13 +335,19 @@ class SolverCosseratDirect:
         # CPU: launching from Python costs ~2.5 us a kernel even with the arguments packed
         # (recorded launches, until the tenth session), ~620 launches per step of a pair; so
         # the step is captured once (for these State, Control and dt) as a Warp CPU graph,
-        # whose replay runs the same kernels in the same order from C++ (pair 1.3x)
-        rec = self._recorded
-        if rec is None or rec[0] is not s or rec[1] is not control or rec[2] != p.dt:
+        # whose replay runs the same kernels in the same order from C++ (pair 1.3x); the last
+        # GRAPHS_KEPT are kept (state_in -> state_out ping-pong between two States replays)
+        kept = self._recorded
+        i = next((i for i, r in enumerate(kept)
+                  if r[0] is s and r[1] is control and r[2] == p.dt), None)
+        if i is None:
             with wp.ScopedCapture(device=device) as capture:
                 self._launch_step(s, control, p, wp.launch)
-            rec = self._recorded = (s, control, p.dt, capture.graph)
-        wp.capture_launch(rec[3])
+            del kept[GRAPHS_KEPT - 1:]
+            kept.insert(0, (s, control, p.dt, capture.graph))
+        else:
+            kept.insert(0, kept.pop(i))
+        wp.capture_launch(kept[0][3])
 
     def _launch_step(self, s: State, control: Control, p, launch) -> None:
         """Every launch of one control step, in order, through ``launch``."""
