@@ -1,5 +1,6 @@
 """Insertion through the access point, containment in the tube union, batching and faults."""
 
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -20,7 +21,7 @@ from endonav.devicesim import (
 )
 from endonav.devicesim import contact_kernels as ck
 from endonav.devicesim import rod_kernels as rk
-from endonav.devicesim.solver import CONTROL_DT
+from endonav.devicesim.solver import CONTROL_DT, cpu_thread_count
 
 
 def y_tree():
@@ -245,7 +246,6 @@ def test_bad_input_gets_one_clear_error():
         device("j_wire")
     with pytest.raises(ValueError, match=r"radius r0\[1\]"):
         TubeSet.from_polyline([[0, 0, 0], [1, 0, 0], [2, 0, 0]], [1.0, np.nan, 1.0])
-    from dataclasses import replace
     fat = replace(GUIDEWIRE_0035, outer_diameter=1.2)
     with pytest.raises(ValueError, match="does not fit the lumen"):
         b = ModelBuilder([fat, MP_CATHETER_0441])
@@ -432,7 +432,7 @@ def test_the_cpu_graph_steps_equal_direct_launches_bit_for_bit():
     changed between steps through the same arrays)."""
     out = {}
     for mode in ("direct", "step", "capture_graph", "outer_capture"):
-        model, state, control, solver = pair_in_bend()
+        model, state, control, solver = pair_in_bend(SolverConfig(cpu_threads=1))
         p = solver.params((1.0 / 7.5) / solver.config.substeps)
         graph = None  # every mode takes one step first (capture_graph's warm-up), a capture none
         if mode == "direct":
@@ -479,7 +479,7 @@ def test_ping_ponging_two_states_replays_two_cpu_graphs(monkeypatch):
         return real(*args, **kwargs)
 
     monkeypatch.setattr(wp, "ScopedCapture", counting)
-    model, a, control, solver = pair_in_bend()
+    model, a, control, solver = pair_in_bend(SolverConfig(cpu_threads=1))
     b = model.state()
     for _ in range(3):
         solver.step(a, b, control)
@@ -493,6 +493,62 @@ def test_ping_ponging_two_states_replays_two_cpu_graphs(monkeypatch):
 STATE_FIELDS = ("positions", "velocities", "orientations", "angular_velocities",
                 "material_coords", "inserted_length", "rotation", "fault", "tip_shape",
                 "laid_rest")
+
+
+def test_cpu_threads_step_shards_of_envs_bit_for_bit_like_one_launch_each():
+    """SolverConfig.cpu_threads: a CPU model of 5 pair envs (two bend tubes of different
+    radii and one env in free space) stepped as 3 shards of envs on 3 threads (0:1, 1:3, 3:5,
+    each a Model / State / Control view of the same memory) ends every State field equal, bit
+    for bit, to the same model stepped with one launch per kernel: 6 control steps with the
+    controls changed between them, one env reset on the whole model half-way (the shards see
+    it through their views), and the last two steps ping-ponged into a second State."""
+    pts, _ = bend_tube()
+    out = []
+    for threads in (1, 3):
+        b = ModelBuilder([GUIDEWIRE_0035, MP_CATHETER_0441])
+        wide = b.add_vasculature(TubeSet.from_polyline(*bend_tube(3.0)))
+        narrow = b.add_vasculature(TubeSet.from_polyline(*bend_tube(2.5)))
+        b.add_envs([wide, narrow, wide, narrow])
+        b.add_free_envs(1)
+        model = b.finalize("cpu")
+        state, control = model.state(), model.control()
+        reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
+        solver = SolverCosseratDirect(model, SolverConfig(cpu_threads=threads))
+        assert [sh.model.n_envs for sh in solver._shards] == ([] if threads == 1 else [1, 2, 2])
+        rng = np.random.default_rng(7)
+        other = model.state()
+        for k in range(6):
+            control.translation_speed.assign(rng.uniform(-20, 40, 10).astype(np.float32))
+            control.rotation_speed.assign(rng.uniform(-3, 3, 10).astype(np.float32))
+            if k == 3:
+                reset_envs(model, state, envs=[2], inserted_length=[80.0, 60.0],
+                           path_points=pts)
+            if k < 4:
+                solver.step(state, state, control)
+            else:
+                solver.step(state, other, control)
+                state, other = other, state
+        out.append({f: getattr(state, f).numpy() for f in STATE_FIELDS})
+    assert not out[0]["fault"].any()
+    assert np.abs(out[0]["inserted_length"] - np.tile([90.0, 70.0], 5)).max() > 1.0  # moved
+    for f in STATE_FIELDS:
+        assert np.array_equal(out[0][f], out[1][f]), f
+
+
+def test_cpu_threads_follow_the_config_then_omp_num_threads(monkeypatch):
+    """cpu_threads > 0 is taken as it is; 0 takes the process's cores, at most
+    OMP_NUM_THREADS (what Ray sets for a task); one env is never sharded; < 0 is refused."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert cpu_thread_count(SolverConfig(cpu_threads=3)) == 3
+    assert cpu_thread_count(SolverConfig()) == 1
+    assert pair_in_bend()[3]._shards == []  # 2 envs, but one thread allowed
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert cpu_thread_count(SolverConfig()) == len(os.sched_getaffinity(0))
+    b = ModelBuilder([GUIDEWIRE_0035])
+    b.add_free_envs(1)
+    assert SolverCosseratDirect(b.finalize("cpu"), SolverConfig(cpu_threads=4))._shards == []
+    with pytest.raises(ValueError, match="cpu_threads"):
+        SolverConfig(cpu_threads=-1)
 
 
 @pytest.mark.parametrize("case", ["soft_hold", "defaults", "damped"])

@@ -7,6 +7,7 @@ shape [env, ...] that share memory with Warp (no copies).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -17,6 +18,22 @@ from endonav.devicesim.contact_kernels import Walls
 from endonav.devicesim.devices import MAX_TIP_ARCS, DeviceSpec
 from endonav.devicesim.rod_kernels import Devices, Layout
 from endonav.devicesim.vessels import TubeGrid, TubeSet, build_grid, lipschitz_bound
+
+
+def env_slice(array: wp.array, n_envs: int, lo: int, hi: int) -> wp.array:
+    """The view of environments ``lo:hi`` of an environment-first array of ``n_envs``
+    environments (shared memory, no copy)."""
+    per_env, rest = divmod(array.shape[0], n_envs)
+    if rest or per_env == 0:
+        raise ValueError(f"env_slice: an array of {array.shape[0]} items is not laid out per "
+                         f"environment for {n_envs} environments")
+    return array[lo * per_env:hi * per_env]
+
+
+def _check_env_range(who: str, n_envs: int, lo: int, hi: int) -> None:
+    if not (0 <= lo < hi <= n_envs):
+        raise ValueError(f"{who}: environments {lo}:{hi} are not a non-empty range of "
+                         f"0:{n_envs}")
 
 
 def frame_for_direction(direction: np.ndarray) -> np.ndarray:
@@ -43,6 +60,12 @@ class Control:
     def torch(self) -> dict:
         return {k: wp.to_torch(getattr(self, k)) for k in ("translation_speed",
                                                             "rotation_speed", "tip_force")}
+
+    def shard(self, n_envs: int, lo: int, hi: int) -> Control:
+        """Environments ``lo:hi`` (of ``n_envs``) as a Control whose arrays are views of these."""
+        _check_env_range("Control.shard", n_envs, lo, hi)
+        return Control(*(env_slice(getattr(self, f.name), n_envs, lo, hi)
+                         for f in dataclasses.fields(self)))
 
 
 @dataclass
@@ -81,6 +104,13 @@ class State:
             "fault": wp.to_torch(self.fault),
             "tip_shape": wp.to_torch(self.tip_shape).view(e, self.n_devices),
         }
+
+    def shard(self, lo: int, hi: int) -> State:
+        """Environments ``lo:hi`` as a State whose arrays are views of these (no copy)."""
+        _check_env_range("State.shard", self.n_envs, lo, hi)
+        views = {f.name: env_slice(getattr(self, f.name), self.n_envs, lo, hi)
+                 for f in dataclasses.fields(self) if isinstance(getattr(self, f.name), wp.array)}
+        return dataclasses.replace(self, n_envs=hi - lo, **views)
 
     def assign(self, other: State) -> None:
         for name in ("positions", "velocities", "orientations", "angular_velocities",
@@ -150,6 +180,22 @@ class Model:
         with wp.ScopedDevice(self.device):
             return Control(wp.zeros(e * nd, dtype=float), wp.zeros(e * nd, dtype=float),
                            wp.zeros(e * nd, dtype=wp.vec3))
+
+    def shard(self, lo: int, hi: int) -> Model:
+        """Environments ``lo:hi`` as a Model of their own: the per-environment arrays are views
+        of these, the devices and vasculatures are shared. A solver on it steps those
+        environments of a State's ``shard`` exactly as the whole model's solver does (every
+        kernel works on one environment at a time), which is how the CPU step runs shards on
+        threads (SolverConfig.cpu_threads)."""
+        _check_env_range("Model.shard", self.n_envs, lo, hi)
+        walls = Walls()
+        walls.assign(self.walls)
+        walls.env_vasculature = env_slice(self.walls.env_vasculature, self.n_envs, lo, hi)
+        return dataclasses.replace(
+            self, n_envs=hi - lo, walls=walls,
+            env_insertion_point=env_slice(self.env_insertion_point, self.n_envs, lo, hi),
+            env_insertion_frame=env_slice(self.env_insertion_frame, self.n_envs, lo, hi),
+            env_vasculature=self.env_vasculature[lo:hi])
 
     def device_slice(self, d: int) -> slice:
         """Vertex slice of device d inside one environment's block."""

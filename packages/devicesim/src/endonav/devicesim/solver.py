@@ -31,6 +31,8 @@ The launch sequence is fixed, so ``capture_graph`` can record a whole control st
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,7 +41,7 @@ import warp as wp
 from endonav.devicesim import contact_kernels as ck
 from endonav.devicesim import rod_kernels as rk
 from endonav.devicesim import rod_parallel as rp
-from endonav.devicesim.model import Control, Model, State
+from endonav.devicesim.model import Control, Model, State, env_slice
 
 CONTROL_DT = 1.0 / 7.5  # paper: about 7.5 Hz control
 GRAPHS_KEPT = 4  # CPU step graphs kept per solver (one per State, Control and dt seen last)
@@ -127,6 +129,13 @@ class SolverConfig:
     # has moved since, still puts it beyond CONTACT_RANGE (contact_kernels.find_contacts):
     # the same planes for about half the queries of a navigating pair
     known_clearance: bool = True
+    # CPU only: Warp runs a CPU launch on one thread, so a CPU model of several environments
+    # is stepped as this many shards of environments (contiguous ranges, each replaying its
+    # own step graph) on as many threads; every kernel works on one environment at a time,
+    # so the states are the same bit for bit. 0: one per core this process may use (at most
+    # OMP_NUM_THREADS where set; cpu_thread_count) and at most one per environment; 1: every
+    # environment in one launch per kernel
+    cpu_threads: int = 0
 
     def __post_init__(self) -> None:
         if self.rod_solver not in ("auto", "thomas", "pcr", "blocks", "twisted"):
@@ -137,6 +146,9 @@ class SolverConfig:
                              "'inline' or 'parallel'")
         if int(self.length_passes) < 0:
             raise ValueError("SolverConfig: length_passes must be >= 0")
+        if int(self.cpu_threads) < 0:
+            raise ValueError(f"SolverConfig: cpu_threads = {self.cpu_threads} must be >= 0 "
+                             "(0: one per core)")
         if not (self.rod_block_dim == 0 or 32 <= self.rod_block_dim <= 1024):
             raise ValueError(f"SolverConfig: rod_block_dim = {self.rod_block_dim} must be 0 "
                              "(auto) or 32..1024")
@@ -220,6 +232,20 @@ def rod_block_dim(config: SolverConfig, n_threads: int, sm_count: int) -> int:
     return block
 
 
+def cpu_thread_count(config: SolverConfig) -> int:
+    """The threads a CPU step may use: SolverConfig.cpu_threads, or for 0 the cores this
+    process may run on, at most OMP_NUM_THREADS where that is set (Ray sets it to a task's
+    CPUs, so parallel workers do not oversubscribe the machine)."""
+    if config.cpu_threads:
+        return int(config.cpu_threads)
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count() or 1)
+    omp = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if omp.isdigit() and int(omp) > 0:
+        cores = min(cores, int(omp))
+    return max(1, cores)
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
@@ -293,6 +319,38 @@ class SolverCosseratDirect:
         # CPU: the step's captured graphs, newest first, as (state, control, dt, graph); a
         # few are kept so that a caller ping-ponging two States replays rather than recaptures
         self._recorded: list[tuple] = []
+        # CPU: solvers of contiguous ranges of environments whose arrays are views of this
+        # one's, stepped on threads (SolverConfig.cpu_threads); the State / Control views
+        # they step, newest first, as (state, control, [(state view, control view)])
+        self._shards: list[SolverCosseratDirect] = []
+        self._shard_views: list[tuple] = []
+        self._pool: ThreadPoolExecutor | None = None
+        threads = min(cpu_thread_count(cfg), m.n_envs)
+        if not cuda and threads > 1:
+            bounds = [m.n_envs * i // threads for i in range(threads + 1)]
+            self._shards = [self._view(bounds[i], bounds[i + 1]) for i in range(threads)]
+
+    def _view(self, lo: int, hi: int) -> SolverCosseratDirect:
+        """A solver of environments ``lo:hi`` whose arrays are views of this one's (a
+        one-item array is a placeholder nothing reads: shared)."""
+        n = self.model.n_envs
+
+        def view(a):
+            return a if a.shape[0] == 1 else env_slice(a, n, lo, hi)
+
+        child = object.__new__(SolverCosseratDirect)
+        child.__dict__.update({k: view(v) if isinstance(v, wp.array) else v
+                               for k, v in self.__dict__.items()})
+        child.model = self.model.shard(lo, hi)
+        child._range = (lo, hi)
+        child._jac = rk.RowJacobians()
+        for name in rk.RowJacobians.vars:
+            setattr(child._jac, name, view(getattr(self._jac, name)))
+        if hasattr(self, "_pcr"):
+            child._pcr = [tuple(view(a) for a in arrays) for arrays in self._pcr]
+        child._params, child._params_dt, child._rods = None, None, None
+        child._recorded, child._shards, child._shard_views = [], [], []
+        return child
 
     def params(self, dt_sub: float) -> rk.Params:
         if self._params_dt != dt_sub:
@@ -325,29 +383,59 @@ class SolverCosseratDirect:
             raise ValueError(f"step: dt = {dt!r} must be a positive number")
         if state_out is not state_in:
             state_out.assign(state_in)
-        m = self.model
-        p = self.params(dt / self.config.substeps)
+        dt_sub = dt / self.config.substeps
         s = state_out
-        device = wp.get_device(m.device)
+        device = wp.get_device(self.model.device)
         if device.is_cuda or device.is_capturing:  # (inside a caller's capture: its graph)
-            self._launch_step(s, control, p, wp.launch)
+            self._launch_step(s, control, self.params(dt_sub), wp.launch)
             return
         # CPU: launching from Python costs ~2.5 us a kernel even with the arguments packed
         # (recorded launches, until the tenth session), ~620 launches per step of a pair; so
         # the step is captured once (for these State, Control and dt) as a Warp CPU graph,
         # whose replay runs the same kernels in the same order from C++ (pair 1.3x); the last
-        # GRAPHS_KEPT are kept (state_in -> state_out ping-pong between two States replays)
+        # GRAPHS_KEPT are kept (state_in -> state_out ping-pong between two States replays).
+        # With shards each replays its own graph on its own thread (the replay releases the
+        # GIL); captures stay on this thread, one at a time
+        if not self._shards:
+            wp.capture_launch(self._cpu_graph(s, control, dt_sub))
+            return
+        graphs = [shard._cpu_graph(sv, cv, dt_sub)
+                  for shard, (sv, cv) in zip(self._shards, self._views(s, control), strict=True)]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(len(graphs) - 1, thread_name_prefix="devicesim")
+        running = [self._pool.submit(wp.capture_launch, g) for g in graphs[1:]]
+        wp.capture_launch(graphs[0])
+        for job in running:
+            job.result()
+
+    def _cpu_graph(self, s: State, control: Control, dt_sub: float):
+        """The CPU graph of one in-place control step of ``s`` (captured on first use)."""
         kept = self._recorded
         i = next((i for i, r in enumerate(kept)
-                  if r[0] is s and r[1] is control and r[2] == p.dt), None)
+                  if r[0] is s and r[1] is control and r[2] == dt_sub), None)
         if i is None:
-            with wp.ScopedCapture(device=device) as capture:
-                self._launch_step(s, control, p, wp.launch)
+            with wp.ScopedCapture(device=wp.get_device(self.model.device)) as capture:
+                self._launch_step(s, control, self.params(dt_sub), wp.launch)
             del kept[GRAPHS_KEPT - 1:]
-            kept.insert(0, (s, control, p.dt, capture.graph))
+            kept.insert(0, (s, control, dt_sub, capture.graph))
         else:
             kept.insert(0, kept.pop(i))
-        wp.capture_launch(kept[0][3])
+        return kept[0][3]
+
+    def _views(self, s: State, control: Control) -> list[tuple[State, Control]]:
+        """Each shard's views of ``s`` and ``control`` (the same objects for the same arrays,
+        so that the shards' graphs replay)."""
+        kept = self._shard_views
+        i = next((i for i, r in enumerate(kept) if r[0] is s and r[1] is control), None)
+        if i is None:
+            n = self.model.n_envs
+            views = [(s.shard(*shard._range), control.shard(n, *shard._range))
+                     for shard in self._shards]
+            del kept[GRAPHS_KEPT - 1:]
+            kept.insert(0, (s, control, views))
+        else:
+            kept.insert(0, kept.pop(i))
+        return kept[0][2]
 
     def _launch_step(self, s: State, control: Control, p, launch) -> None:
         """Every launch of one control step, in order, through ``launch``."""
