@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 import os
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 
 import numpy as np
@@ -246,6 +246,22 @@ def cpu_thread_count(config: SolverConfig) -> int:
     return max(1, cores)
 
 
+def kept_for(kept: list, key: tuple, make):
+    """The value kept in ``kept`` (newest first, at most GRAPHS_KEPT of (state, control, dt,
+    value)) for ``key`` = (state, control, dt), matched by identity; made by ``make()`` and
+    kept if there is none (the oldest dropped)."""
+    s, control, dt = key
+    i = next((i for i, r in enumerate(kept)
+              if r[0] is s and r[1] is control and r[2] == dt), None)
+    if i is None:
+        value = make()
+        del kept[GRAPHS_KEPT - 1:]
+        kept.insert(0, (s, control, dt, value))
+    else:
+        kept.insert(0, kept.pop(i))
+    return kept[0][3]
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
@@ -321,7 +337,7 @@ class SolverCosseratDirect:
         self._recorded: list[tuple] = []
         # CPU: solvers of contiguous ranges of environments whose arrays are views of this
         # one's, stepped on threads (SolverConfig.cpu_threads); the State / Control views
-        # they step, newest first, as (state, control, [(state view, control view)])
+        # they step, newest first, as (state, control, 0.0, [(state view, control view)])
         self._shards: list[SolverCosseratDirect] = []
         self._shard_views: list[tuple] = []
         self._pool: ThreadPoolExecutor | None = None
@@ -404,38 +420,28 @@ class SolverCosseratDirect:
         if self._pool is None:
             self._pool = ThreadPoolExecutor(len(graphs) - 1, thread_name_prefix="devicesim")
         running = [self._pool.submit(wp.capture_launch, g) for g in graphs[1:]]
-        wp.capture_launch(graphs[0])
+        try:
+            wp.capture_launch(graphs[0])
+        finally:
+            wait(running)  # no shard still running when step returns or raises
         for job in running:
             job.result()
 
     def _cpu_graph(self, s: State, control: Control, dt_sub: float):
         """The CPU graph of one in-place control step of ``s`` (captured on first use)."""
-        kept = self._recorded
-        i = next((i for i, r in enumerate(kept)
-                  if r[0] is s and r[1] is control and r[2] == dt_sub), None)
-        if i is None:
-            with wp.ScopedCapture(device=wp.get_device(self.model.device)) as capture:
+        def capture():
+            with wp.ScopedCapture(device=wp.get_device(self.model.device)) as cap:
                 self._launch_step(s, control, self.params(dt_sub), wp.launch)
-            del kept[GRAPHS_KEPT - 1:]
-            kept.insert(0, (s, control, dt_sub, capture.graph))
-        else:
-            kept.insert(0, kept.pop(i))
-        return kept[0][3]
+            return cap.graph
+
+        return kept_for(self._recorded, (s, control, dt_sub), capture)
 
     def _views(self, s: State, control: Control) -> list[tuple[State, Control]]:
         """Each shard's views of ``s`` and ``control`` (the same objects for the same arrays,
         so that the shards' graphs replay)."""
-        kept = self._shard_views
-        i = next((i for i, r in enumerate(kept) if r[0] is s and r[1] is control), None)
-        if i is None:
-            n = self.model.n_envs
-            views = [(s.shard(*shard._range), control.shard(n, *shard._range))
-                     for shard in self._shards]
-            del kept[GRAPHS_KEPT - 1:]
-            kept.insert(0, (s, control, views))
-        else:
-            kept.insert(0, kept.pop(i))
-        return kept[0][2]
+        n = self.model.n_envs
+        return kept_for(self._shard_views, (s, control, 0.0), lambda: [
+            (s.shard(*shard._range), control.shard(n, *shard._range)) for shard in self._shards])
 
     def _launch_step(self, s: State, control: Control, p, launch) -> None:
         """Every launch of one control step, in order, through ``launch``."""
