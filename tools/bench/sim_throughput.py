@@ -160,7 +160,7 @@ def run(n_envs, device, devices, patients, steps, substeps, iterations, kernels,
     elapsed = time.perf_counter() - t0
     row = {
         "envs": n_envs, "steps": steps, "seconds": elapsed, "rod_solver": solver.rod_solver,
-        "redraw": redraw,
+        "redraw": redraw, "cpu_shards": solver.cpu_shards,
         "control_steps_per_s": n_envs * steps / elapsed,
         "faulty_fraction": float(state.fault.numpy().mean()),
         "mean_inserted_mm": float(state.inserted_length.numpy().mean()),
@@ -213,6 +213,7 @@ def main(argv=None):
         print(f"{n:6d} envs  {row['rod_solver']:6s} {row['control_steps_per_s']:12.1f} "
               f"control steps/s  {1e3 * row['seconds'] / row['steps']:8.2f} ms/step  "
               f"faulty {row['faulty_fraction']:.3f}"
+              + (f"  {row['cpu_shards']} threads" if row["cpu_shards"] > 1 else "")
               + (f"  {row['gpu_bytes_per_env'] / 1024:.1f} KiB/env"
                  if "gpu_bytes_per_env" in row else ""), flush=True)
     from endonav.devicesim import SolverConfig

@@ -515,6 +515,7 @@ def test_cpu_threads_step_shards_of_envs_bit_for_bit_like_one_launch_each():
         reset_envs(model, state, inserted_length=[90.0, 70.0], path_points=pts)
         solver = SolverCosseratDirect(model, SolverConfig(cpu_threads=threads))
         assert [sh.model.n_envs for sh in solver._shards] == ([] if threads == 1 else [1, 2, 2])
+        assert solver.cpu_shards == threads
         rng = np.random.default_rng(7)
         other = model.state()
         for k in range(6):
@@ -541,12 +542,12 @@ def test_cpu_threads_follow_the_config_then_omp_num_threads(monkeypatch):
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
     assert cpu_thread_count(SolverConfig(cpu_threads=3)) == 3
     assert cpu_thread_count(SolverConfig()) == 1
-    assert pair_in_bend()[3]._shards == []  # 2 envs, but one thread allowed
+    assert pair_in_bend()[3].cpu_shards == 1  # 2 envs, but one thread allowed
     monkeypatch.delenv("OMP_NUM_THREADS")
     assert cpu_thread_count(SolverConfig()) == len(os.sched_getaffinity(0))
     b = ModelBuilder([GUIDEWIRE_0035])
     b.add_free_envs(1)
-    assert SolverCosseratDirect(b.finalize("cpu"), SolverConfig(cpu_threads=4))._shards == []
+    assert SolverCosseratDirect(b.finalize("cpu"), SolverConfig(cpu_threads=4)).cpu_shards == 1
     with pytest.raises(ValueError, match="cpu_threads"):
         SolverConfig(cpu_threads=-1)
 

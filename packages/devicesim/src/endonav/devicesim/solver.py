@@ -346,6 +346,11 @@ class SolverCosseratDirect:
             bounds = [m.n_envs * i // threads for i in range(threads + 1)]
             self._shards = [self._view(bounds[i], bounds[i + 1]) for i in range(threads)]
 
+    @property
+    def cpu_shards(self) -> int:
+        """How many shards of environments (threads) a CPU step runs (1 on a GPU)."""
+        return max(1, len(self._shards))
+
     def _view(self, lo: int, hi: int) -> SolverCosseratDirect:
         """A solver of environments ``lo:hi`` whose arrays are views of this one's (a
         one-item array is a placeholder nothing reads: shared)."""
