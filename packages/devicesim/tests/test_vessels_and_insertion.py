@@ -536,6 +536,39 @@ def test_cpu_threads_step_shards_of_envs_bit_for_bit_like_one_launch_each():
         assert np.array_equal(out[0][f], out[1][f]), f
 
 
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="fork is POSIX-only")
+def test_a_forked_child_steps_a_sharded_model_with_threads_of_its_own():
+    """A forked process has none of its parent's threads: a solver that stepped on threads
+    before the fork still steps in the child (it starts its own pool) instead of waiting
+    forever for the parent's, and the child's state equals the parent's next step."""
+    import time
+
+    model, state, control, solver = pair_in_bend(SolverConfig(cpu_threads=2))
+    assert solver.cpu_shards == 2
+    solver.step(state, state, control)
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: one step, its positions to the parent, and out
+        os.close(r)
+        try:
+            solver.step(state, state, control)
+            os.write(w, state.positions.numpy().tobytes())
+        finally:
+            os._exit(0)
+    os.close(w)
+    deadline = time.monotonic() + 120.0
+    while os.waitpid(pid, os.WNOHANG) == (0, 0):
+        if time.monotonic() > deadline:
+            os.kill(pid, 9)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child did not finish its step")
+        time.sleep(0.05)
+    with os.fdopen(r, "rb") as f:
+        child = np.frombuffer(f.read(), dtype=np.float32)
+    solver.step(state, state, control)
+    assert np.array_equal(child, state.positions.numpy().ravel())
+
+
 def test_cpu_threads_follow_the_config_then_omp_num_threads(monkeypatch):
     """cpu_threads > 0 is taken as it is; 0 takes the process's cores, at most
     OMP_NUM_THREADS (what Ray sets for a task); one env is never sharded; < 0 is refused."""

@@ -340,7 +340,7 @@ class SolverCosseratDirect:
         # they step, newest first, as (state, control, 0.0, [(state view, control view)])
         self._shards: list[SolverCosseratDirect] = []
         self._shard_views: list[tuple] = []
-        self._pool: ThreadPoolExecutor | None = None
+        self._pool: tuple[int, ThreadPoolExecutor] | None = None  # (process id, pool)
         threads = min(cpu_thread_count(cfg), m.n_envs)
         if not cuda and threads > 1:
             bounds = [m.n_envs * i // threads for i in range(threads + 1)]
@@ -422,9 +422,10 @@ class SolverCosseratDirect:
             return
         graphs = [shard._cpu_graph(sv, cv, dt_sub)
                   for shard, (sv, cv) in zip(self._shards, self._views(s, control), strict=True)]
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(len(graphs) - 1, thread_name_prefix="devicesim")
-        running = [self._pool.submit(wp.capture_launch, g) for g in graphs[1:]]
+        if self._pool is None or self._pool[0] != os.getpid():  # (a forked child has no threads)
+            self._pool = (os.getpid(),
+                          ThreadPoolExecutor(len(graphs) - 1, thread_name_prefix="devicesim"))
+        running = [self._pool[1].submit(wp.capture_launch, g) for g in graphs[1:]]
         try:
             wp.capture_launch(graphs[0])
         finally:
