@@ -114,3 +114,30 @@ def test_mppi_converges_to_the_best_action_for_every_environment():
     for e, h in enumerate(horizon.tolist()):
         assert (res.std[e, :h] > 0).all() and (res.std[e, h:] == 0).all()
     assert (res.sigma_bar < 0.2).all()  # a concentrated proposal
+
+
+def test_episodic_planning_adds_nothing_after_a_predicted_termination():
+    """With the termination head saying 'terminal' for every state, the return of a sequence is
+    its first reward alone (no later rewards, no terminal value); saying 'never' gives the
+    ordinary return."""
+    import torch
+
+    from endonav.agents.config import TDMPC2Config
+    from endonav.agents.planner import mppi_return
+    from endonav.agents.world_model import WorldModel
+
+    torch.manual_seed(0)
+    cfg = TDMPC2Config(enc_dim=16, mlp_dim=16, latent_dim=16, num_q=2, num_bins=11,
+                       lstm_dim=0, episodic=True)
+    m = WorldModel(cfg, 5, 2).eval()
+    torch.nn.init.normal_(m._reward[-1].weight, std=0.5)  # a non-zero reward head
+    z = torch.softmax(torch.randn(3, 4, 16), -1)
+    a = torch.rand(3, 4, 3, 2) * 2 - 1
+    h = torch.tensor([3, 3, 2])
+    m.termination = lambda z, task=None, logits=False: torch.ones(z.shape[:-1])
+    G = mppi_return(m, z, a, h, 0.9)
+    assert torch.allclose(G, m.reward_value(z, a[:, :, 0]), atol=1e-6)
+    m.termination = lambda z, task=None, logits=False: torch.zeros(z.shape[:-1])
+    G_open = mppi_return(m, z, a, h, 0.9)
+    m._termination = None  # the non-episodic path: the same numbers
+    assert torch.allclose(G_open, mppi_return(m, z, a, h, 0.9), atol=1e-6)

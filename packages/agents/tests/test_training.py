@@ -73,13 +73,13 @@ def test_resumed_training_is_bit_identical(tmp_path, algo):
             eval_episodes=2,
             log=lambda *a: None,
             env_kwargs=ENV,
+            checkpoint_every=30,  # segments end mid-episode (episodes are 20 steps)
         )
 
     straight = trainer(tmp_path / "a")
     straight.run(120)
     first_half = trainer(tmp_path / "b")
-    first_half.run(80)
-    first_half.save_checkpoint()
+    first_half.run(90)  # the process "stops" after its third checkpoint
     resumed = trainer(tmp_path / "b")
     resumed.load_checkpoint(tmp_path / "b" / "checkpoint")
     resumed.run(120)

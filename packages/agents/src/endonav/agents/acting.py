@@ -3,7 +3,20 @@ embedder sees, and (for TD-MPC2) the warm-start mean and the current planning ho
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+
+def as_tensor(x, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """A tensor on `device` from a tensor (no copy if already there) or an array."""
+    if torch.is_tensor(x):
+        return x.to(device=device, dtype=dtype)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+def like_input(action: torch.Tensor, obs):
+    """Actions as the caller gave observations: a tensor for a tensor, else a NumPy array."""
+    return action if torch.is_tensor(obs) else action.cpu().numpy()
 
 
 class ObservationWindow:

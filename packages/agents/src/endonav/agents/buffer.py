@@ -96,6 +96,18 @@ def choose_storage_device(nbytes: int) -> torch.device:
 
 
 class ReplayBuffer:
+    """Ring storage of transitions on one device (GPU or host), written and sampled there.
+
+    `add` takes one vector-env step as tensors or arrays with a leading [num_envs] axis and
+    stages it per environment on the storage device; every episode that ends in that step is
+    committed as a block (in environment order) by one masked scatter, without a host sync.
+    `sample` draws sequence starts on the device as well (rejection sampling over candidates:
+    a start is valid when its episode holds at least `horizon - 1` later transitions), so a
+    training loop on the GPU never waits for the host. `size`, `head` and `len()` read the
+    device counters (a sync): call them outside the step loop."""
+
+    CANDIDATES = 16  # start candidates drawn per sampled sequence
+
     def __init__(
         self,
         obs_dim: int,
@@ -113,24 +125,30 @@ class ReplayBuffer:
             device = choose_storage_device(self.nbytes_per_transition * self.capacity)
         self.device = torch.device(device)
         pin = self.device.type == "cpu" and torch.cuda.is_available()
-        self.data = {
+        # one scratch row past the end: masked-out writes of a commit land there
+        self._store = {
             k: torch.zeros(
-                (self.capacity, *shape), dtype=_TORCH[dt], device=self.device, pin_memory=pin
+                (self.capacity + 1, *shape), dtype=_TORCH[dt], device=self.device, pin_memory=pin
             )
             for k, (dt, shape) in self.spec.items()
         }
-        self.size = 0  # committed transitions held
-        self.head = 0  # next storage row to write
+        self.data = {k: v[: self.capacity] for k, v in self._store.items()}
+        # later transitions of the same episode still stored after each row (not saved: derived)
+        self._remaining = torch.full((self.capacity + 1,), -1, dtype=torch.int64,
+                                     device=self.device)
+        dev = self.device
+        self._size = torch.zeros((), dtype=torch.int64, device=dev)  # committed transitions
+        self._head = torch.zeros((), dtype=torch.int64, device=dev)  # next storage row
+        self._next_episode = torch.zeros((), dtype=torch.int64, device=dev)
+        self._next_serial = torch.zeros((), dtype=torch.int64, device=dev)
         self.uuid = uuid or uuidlib.uuid4().hex
         self.sources = [self.uuid]
-        self.next_episode = 0
-        self.next_serial = 0
-        self.rng = np.random.Generator(np.random.PCG64(seed))
-        # host copies of the episode bookkeeping: sampling validates starts without a GPU sync
-        self._host_episode = np.full(self.capacity, -1, np.int64)
-        self._host_step = np.zeros(self.capacity, np.int64)
-        self._stage: dict[str, np.ndarray] = {}
-        self._stage_len = np.zeros(0, dtype=np.int64)
+        self.rng = torch.Generator(device=dev)
+        self.rng.manual_seed(int(seed))
+        self._stage: dict[str, torch.Tensor] = {}
+        self._stage_len = torch.zeros(0, dtype=torch.int64, device=dev)
+        self._stage_bound = 0  # host upper bound of the longest staged fragment
+        self._checked: set[int] = set()  # horizons for which a valid start was seen
 
     @property
     def nbytes_per_transition(self) -> int:
@@ -138,109 +156,160 @@ class ReplayBuffer:
             int(np.dtype(dt).itemsize * np.prod(s, dtype=np.int64)) for dt, s in self.spec.values()
         )
 
+    @property
+    def size(self) -> int:
+        return int(self._size)
+
+    @property
+    def head(self) -> int:
+        return int(self._head)
+
+    @property
+    def next_episode(self) -> int:
+        return int(self._next_episode)
+
+    @property
+    def next_serial(self) -> int:
+        return int(self._next_serial)
+
     def __len__(self) -> int:
         return self.size
 
     # --- writing ---------------------------------------------------------------------------
+    _STAGED = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "task_id")
+
     def _ensure_stage(self, num_envs: int, length: int) -> None:
         cur_e, cur_l = self._stage["obs"].shape[:2] if self._stage else (0, 0)
         if num_envs <= cur_e and length <= cur_l:
             return
         new_e, new_l = max(num_envs, cur_e), max(length, 2 * cur_l, 16)
         stage = {}
-        for k in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "task_id"):
+        for k in self._STAGED:
             dt, shape = self.spec[k]
-            stage[k] = np.zeros((new_e, new_l, *shape), dtype=dt)
+            stage[k] = torch.zeros((new_e, new_l, *shape), dtype=_TORCH[dt], device=self.device)
             if self._stage:
                 stage[k][:cur_e, :cur_l] = self._stage[k]
         self._stage = stage
-        self._stage_len = np.concatenate([self._stage_len, np.zeros(new_e - cur_e, np.int64)])
+        self._stage_len = torch.cat(
+            [self._stage_len, torch.zeros(new_e - cur_e, dtype=torch.int64, device=self.device)]
+        )
+
+    def _tensor(self, v, key: str, n: int) -> torch.Tensor:
+        dt, shape = self.spec[key]
+        t = torch.as_tensor(v) if torch.is_tensor(v) else torch.as_tensor(np.asarray(v))
+        return t.to(self.device, _TORCH[dt], non_blocking=True).reshape(n, *shape)
 
     def add(self, obs, action, reward, next_obs, terminated, truncated, task_id=None) -> None:
-        """Add one vector-env step: arrays with a leading [num_envs] axis. `next_obs` must be
-        the true successor observation (the final observation where an episode ended).
-        Episodes are committed when they terminate or are truncated."""
-        obs = np.asarray(obs, np.float32)
-        n = obs.shape[0]
-        self._ensure_stage(n, int(self._stage_len[:n].max(initial=0)) + 1)
-        rows, cols = np.arange(n), self._stage_len[:n]
+        """Add one vector-env step: tensors (any device) or arrays with a leading [num_envs]
+        axis. `next_obs` must be the true successor observation (the final observation where an
+        episode ended). Episodes are committed when they terminate or are truncated."""
+        n = int(obs.shape[0])
+        if self._stage_bound + 1 > (self._stage["obs"].shape[1] if self._stage else 0):
+            if len(self._stage_len):  # the bound is loose: read the longest fragment (rare sync)
+                self._stage_bound = int(self._stage_len.max())
+            self._ensure_stage(n, self._stage_bound + 1)
+        if n > self._stage["obs"].shape[0]:
+            self._ensure_stage(n, self._stage["obs"].shape[1])
         values = {
-            "obs": obs,
-            "action": action,
-            "reward": reward,
-            "next_obs": next_obs,
-            "terminated": terminated,
-            "truncated": truncated,
+            "obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
+            "terminated": terminated, "truncated": truncated,
             "task_id": np.zeros(n, np.int32) if task_id is None else task_id,
         }
+        rows = torch.arange(n, device=self.device)
+        cols = self._stage_len[:n].clone()
         for k, v in values.items():
-            self._stage[k][rows, cols] = np.asarray(v).reshape(self._stage[k][rows, cols].shape)
+            self._stage[k][rows, cols] = self._tensor(v, k, n)
         self._stage_len[:n] += 1
-        for e in np.flatnonzero(np.asarray(terminated) | np.asarray(truncated)):
-            self._commit(int(e))
+        self._stage_bound += 1
+        ended = self._stage["terminated"][rows, cols] | self._stage["truncated"][rows, cols]
+        if self.device.type == "cpu" and not bool(ended.any()):
+            return  # (on the host the check is free; on a GPU the masked commit is cheaper)
+        self._commit(ended)
 
     def flush(self) -> None:
         """Commit every in-flight episode fragment, marking its last transition truncated."""
-        for e in np.flatnonzero(self._stage_len):
-            self._stage["truncated"][e, self._stage_len[e] - 1] = True
-            self._commit(int(e))
+        if not self._stage:
+            return
+        n = len(self._stage_len)
+        live = self._stage_len > 0
+        rows = torch.arange(n, device=self.device)
+        last = (self._stage_len - 1).clamp_min(0)
+        tr = self._stage["truncated"]
+        tr[rows, last] = tr[rows, last] | live
+        self._commit(live)
 
-    def _commit(self, e: int) -> None:
-        n = int(self._stage_len[e])
-        if n > self.capacity:
-            raise ValueError(f"episode of {n} transitions does not fit capacity {self.capacity}")
-        block = {k: self._stage[k][e, :n] for k in self._stage}
-        block["env_id"] = np.full(n, e, np.int32)
-        block["episode"] = np.full(n, self.next_episode, np.int64)
-        block["step"] = np.arange(n, dtype=np.int32)
-        block["source"] = np.full(n, self.sources.index(self.uuid), np.int32)
-        block["serial"] = self.next_serial + np.arange(n, dtype=np.int64)
-        self._write_block(block)
-        self.next_episode += 1
-        self.next_serial += n
-        self._stage_len[e] = 0
+    def _commit(self, ended: torch.Tensor) -> None:
+        """Write the staged fragments of the environments in `ended` [n] (bool, on the device)
+        to the ring as blocks, in environment order; all on the device."""
+        n = ended.shape[0]
+        C, dev = self.capacity, self.device
+        L = self._stage["obs"].shape[1]
+        lens = torch.where(ended, self._stage_len[:n], 0)
+        if dev.type == "cpu" and bool((lens > C).any()):  # (a GPU keeps the last C rows)
+            raise ValueError(
+                f"episode of {int(lens.max())} transitions does not fit capacity {self.capacity}"
+            )
+        offs = torch.cumsum(lens, 0) - lens  # each block's first row, relative to the head
+        total = lens.sum()
+        t = torch.arange(L, device=dev)
+        rel = offs[:, None] + t[None]  # [n, L]
+        # inside a fragment, and not overwritten by a later block of the same commit
+        keep = (t[None] < lens[:, None]) & (rel >= total - C)
+        dest = torch.where(keep, (self._head + rel) % C, C).reshape(-1)
+        rank = torch.cumsum(ended.long(), 0) - ended.long()
+        meta = {
+            "env_id": torch.arange(n, device=dev, dtype=torch.int32)[:, None].expand(n, L),
+            "episode": (self._next_episode + rank)[:, None].expand(n, L),
+            "step": t.to(torch.int32)[None].expand(n, L),
+            "source": torch.full((n, L), self.sources.index(self.uuid), dtype=torch.int32,
+                                 device=dev),
+            "serial": self._next_serial + rel,
+        }
+        for k in self._STAGED:
+            v = self._stage[k][:n, :L]
+            self._store[k].index_put_((dest,), v.reshape(n * L, *v.shape[2:]))
+        for k, v in meta.items():
+            self._store[k].index_put_((dest,), v.reshape(-1).to(self._store[k].dtype))
+        self._remaining.index_put_((dest,), (lens[:, None] - 1 - t[None]).reshape(-1))
+        self._remaining[C] = -1
+        self._next_episode += ended.long().sum()
+        self._next_serial += total
+        self._head.copy_((self._head + total) % C)
+        self._size.copy_(torch.clamp(self._size + total, max=C))
+        self._stage_len[:n] = torch.where(ended, 0, self._stage_len[:n])
 
-    def _write_block(self, block: dict[str, np.ndarray]) -> None:
-        n = len(block["obs"])
-        first = min(n, self.capacity - self.head)
-        rows = (self.head + np.arange(n)) % self.capacity
-        self._host_episode[rows], self._host_step[rows] = block["episode"], block["step"]
-        for k, v in block.items():
-            t = torch.from_numpy(np.ascontiguousarray(v))
-            self.data[k][self.head : self.head + first] = t[:first]
-            if first < n:  # wrap around the ring
-                self.data[k][: n - first] = t[first:]
-        self.head = (self.head + n) % self.capacity
-        self.size = min(self.size + n, self.capacity)
+    def _recompute_remaining(self) -> None:
+        """`_remaining` of every stored row from the episode and step columns (after load)."""
+        rows = torch.from_numpy(self.ordered_rows()).to(self.device)
+        self._remaining.fill_(-1)
+        if len(rows) == 0:
+            return
+        ep = self.data["episode"][rows]
+        _, counts = torch.unique_consecutive(ep, return_counts=True)
+        ends = torch.cumsum(counts, 0) - 1  # last position of each run
+        run_end = torch.repeat_interleave(ends, counts)
+        self._remaining[rows] = run_end - torch.arange(len(rows), device=self.device)
 
     # --- sampling --------------------------------------------------------------------------
-    def _valid_starts(self, idx: np.ndarray, horizon: int) -> np.ndarray:
-        last = (idx + horizon - 1) % self.capacity
-        ep, step = self._host_episode, self._host_step
-        return (ep[idx] == ep[last]) & (step[last] - step[idx] == horizon - 1)
-
     def sample(self, batch_size: int, horizon: int = 1, history: int = 0) -> SequenceBatch:
         """Uniformly sample `batch_size` sequences of `horizon` consecutive transitions of one
         episode (never crossing an episode end), each preceded by up to `history` earlier
-        observations of the same episode (the LSTM burn-in)."""
-        if self.size == 0:
-            raise ValueError("cannot sample from an empty replay buffer")
-        idx = np.empty(batch_size, np.int64)
-        todo = np.arange(batch_size)
-        for _ in range(1000):
-            draw = self.rng.integers(0, self.size, size=len(todo))
-            ok = self._valid_starts(draw, horizon)
-            idx[todo[ok]] = draw[ok]
-            todo = todo[~ok]
-            if len(todo) == 0:
-                break
-        else:
-            raise ValueError(f"no sequence of {horizon} transitions within one episode found")
+        observations of the same episode (the LSTM burn-in). On the storage device, no sync
+        (after the first call per horizon, which checks that a valid start exists)."""
         C, dev = self.capacity, self.device
-        i = torch.from_numpy(idx)
-        if dev.type == "cuda":  # from pinned memory the copy is asynchronous (no stream sync)
-            i = i.pin_memory()
-        i = i.to(dev, non_blocking=True)
+        if horizon not in self._checked:
+            if self.size == 0:
+                raise ValueError("cannot sample from an empty replay buffer")
+            if not bool((self._remaining[:C] >= horizon - 1).any()):
+                raise ValueError(f"no sequence of {horizon} transitions within one episode found")
+            self._checked.add(horizon)
+        u = torch.rand(batch_size, self.CANDIDATES, generator=self.rng, device=dev)
+        cand = (u * self._size).long().clamp_max(C - 1)
+        ok = self._remaining[cand] >= horizon - 1
+        first_ok = torch.argmax(ok.to(torch.int8), dim=1, keepdim=True)
+        i = cand.gather(1, first_ok).squeeze(1)
+        row_ok = ok.any(1)  # (a row whose candidates all failed takes another row's start)
+        i = torch.where(row_ok, i, i[torch.argmax(row_ok.to(torch.int8))])
         d = self.data
         hl = torch.zeros(batch_size, dtype=torch.long, device=dev)
         if history > 0:  # count preceding observations of the same episode still stored
@@ -248,7 +317,7 @@ class ReplayBuffer:
             prev = (i[:, None] - k) % C
             same = (d["episode"][prev] == d["episode"][i][:, None]) & (
                 d["step"][prev] == d["step"][i][:, None] - k
-            )
+            ) & (self._remaining[prev] >= 0)
             hl = torch.cumprod(same.long(), dim=1).sum(1)
         T = history + horizon + 1
         j = torch.arange(T, device=dev)
@@ -289,15 +358,17 @@ class ReplayBuffer:
                 writer.write({k: v[r].cpu().numpy() for k, v in self.data.items()})
             manifest = self._manifest_base(writer.finish())
             stage = {}
-            if self._stage and self._stage_len.any():
+            if self._stage and bool(self._stage_len.any()):
                 L = int(self._stage_len.max())
                 for k, v in {
                     **{k: v[:, :L] for k, v in self._stage.items()},
                     "length": self._stage_len,
                 }.items():
-                    stage[k] = _write_npy(tmp / f"staging-{k}.npy", np.ascontiguousarray(v))
+                    arr = np.ascontiguousarray(v.cpu().numpy())
+                    stage[k] = _write_npy(tmp / f"staging-{k}.npy", arr)
             manifest["staging"] = stage
-            manifest["rng"] = self.rng.bit_generator.state
+            manifest["rng"] = {"device": self.device.type,
+                               "torch_state": self.rng.get_state().tolist()}
             _write_json(tmp / "manifest.json", manifest)
         return path
 
@@ -342,7 +413,8 @@ class ReplayBuffer:
         buf.sources = list(m["sources"])
         if buf.uuid not in buf.sources:  # a fused buffer records new transitions as itself
             buf.sources.append(buf.uuid)
-        buf.next_episode, buf.next_serial = m["next_episode"], m["next_serial"]
+        buf._next_episode.fill_(int(m["next_episode"]))
+        buf._next_serial.fill_(int(m["next_serial"]))
         same_layout = capacity == m.get("capacity") and n == capacity
         offset = m["head"] if same_layout else 0
         for field, start, arr in iter_chunks(path, m, verify=verify):
@@ -350,22 +422,24 @@ class ReplayBuffer:
             buf.data[field][torch.from_numpy(rows).to(buf.device)] = torch.from_numpy(
                 np.array(arr)
             ).to(buf.device)
-        buf.size, buf.head = n, (offset + n) % capacity
-        buf._host_episode[:] = buf.data["episode"].cpu().numpy()
-        buf._host_step[:] = buf.data["step"].cpu().numpy()
-        buf._host_episode[buf.size :] = -1
+        buf._size.fill_(n)
+        buf._head.fill_((offset + n) % capacity)
+        buf._recompute_remaining()
         if m.get("staging"):
             st = {
                 k: _read_npy(path, path / f"staging-{k}.npy", info, verify)
                 for k, info in m["staging"].items()
             }
-            buf._stage_len = st.pop("length").astype(np.int64)
-            E = len(buf._stage_len)
+            length = torch.from_numpy(st.pop("length").astype(np.int64))
+            E = len(length)
             buf._ensure_stage(E, max(16, max(a.shape[1] for a in st.values())))
+            buf._stage_len = length.to(buf.device)
+            buf._stage_bound = int(length.max()) if E else 0
             for k, a in st.items():
-                buf._stage[k][:, : a.shape[1]] = a
-        if seed is None and "rng" in m:
-            buf.rng.bit_generator.state = m["rng"]
+                buf._stage[k][:, : a.shape[1]] = torch.from_numpy(np.array(a)).to(buf.device)
+        rng = m.get("rng")
+        if seed is None and isinstance(rng, dict) and rng.get("device") == buf.device.type:
+            buf.rng.set_state(torch.tensor(rng["torch_state"], dtype=torch.uint8))
         return buf
 
 

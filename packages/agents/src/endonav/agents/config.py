@@ -65,6 +65,10 @@ class TDMPC2Config:
     discount: float | None = None  # set to override the heuristic above
     seed_steps: int | None = None  # ref: max(1000, 5 * episode_length) random steps
     utd: float = 1.0  # gradient updates per environment step (ref: 1)
+    # Episodic tasks (ref `episodic`): a termination head trained on the terminal flags, and
+    # MPPI adds no reward or value after a state it predicts terminal. On for navigation.
+    episodic: bool = False
+    termination_coef: float = 1.0  # ref
 
     # --- planning: MPPI (paper eqs. mppi_return .. mppi_update) ----------------------------
     mpc: bool = True  # False acts with the policy prior alone

@@ -44,16 +44,21 @@ def mppi_return(
     Returns G [E, N]."""
     H = actions.shape[2]
     valid = torch.arange(H, device=z.device) < horizon[:, None]  # [E, H]: h < H_e
-    G = torch.zeros(z.shape[:2], device=z.device, dtype=z.dtype)
+    G = torch.zeros(z.shape[:2], device=z.device, dtype=torch.float32)
+    episodic = getattr(model, "_termination", None) is not None
+    alive = torch.ones_like(G)  # 0 once a predicted terminal state was passed (episodic)
     z_terminal = z
     for h in range(H):
         r = model.reward_value(z, actions[:, :, h], task)  # r_eta(z_h, a_h)
-        G = G + (discount**h) * r * valid[:, h, None]
+        G = G + (discount**h) * r * valid[:, h, None] * alive
         z = model.next(z, actions[:, :, h], task)  # z_{h+1} = d(z_h, a_h)
         z_terminal = torch.where((horizon == h + 1)[:, None, None], z, z_terminal)
+        if episodic:  # ref `episodic`: nothing is added after a predicted termination
+            ended = (model.termination(z, task) > 0.5) & valid[:, h, None]
+            alive = alive * (~ended).to(alive.dtype)
     a_terminal = model.pi(z_terminal, task)[0]  # a~ ~ pi(. | z_H)
     q_terminal = model.Q(z_terminal, a_terminal, task, return_type="avg")  # Q-bar: mean of 2
-    return G + torch.pow(discount, horizon.to(G.dtype))[:, None] * q_terminal
+    return G + torch.pow(discount, horizon.to(G.dtype))[:, None] * q_terminal * alive
 
 
 def mppi_update(

@@ -10,12 +10,11 @@ from __future__ import annotations
 import copy
 import math
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .acting import ObservationWindow
+from .acting import ObservationWindow, as_tensor, like_input
 from .buffer import ReplayBuffer
 from .config import SACConfig
 from .layers import LSTMEmbedder
@@ -129,11 +128,12 @@ class SAC:
 
     @torch.no_grad()
     def act(self, obs, first, state: SACActingState, task=None, eval_mode: bool = False):
-        obs = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
-        first = torch.as_tensor(np.asarray(first), dtype=torch.bool, device=self.device)
+        given = obs
+        obs = as_tensor(obs, torch.float32, self.device)
+        first = as_tensor(first, torch.bool, self.device)
         seq, pos = state.window.push(obs, first)
         action, _, mean = self.actor(seq, pos)
-        return (mean if eval_mode else action)[:, 0].cpu().numpy()
+        return like_input((mean if eval_mode else action)[:, 0], given)
 
     def update(self, buffer: ReplayBuffer) -> dict[str, float]:
         c = self.cfg

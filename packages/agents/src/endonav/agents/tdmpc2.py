@@ -22,11 +22,10 @@ from __future__ import annotations
 import contextlib
 import warnings
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .acting import ObservationWindow
+from .acting import ObservationWindow, as_tensor, like_input
 from .buffer import ReplayBuffer
 from .config import TDMPC2Config
 from .layers import upcast
@@ -81,6 +80,7 @@ LOSS_KEYS = (
     "value_loss",
     "pi_loss",
     "total_loss",
+    "termination_loss",
     "grad_norm",
     "pi_scale",
 )
@@ -163,17 +163,16 @@ class TDMPC2:
         """Actions in [-1, 1]^A for a batch of environments. `first[e]` marks the first
         observation of an episode: the horizon resets to H_base and the warm start is dropped."""
         c = self.cfg
-        obs = torch.as_tensor(np.asarray(obs), dtype=torch.float32, device=self.device)
-        first = torch.as_tensor(np.asarray(first), dtype=torch.bool, device=self.device)
-        task = (
-            None if task is None else torch.as_tensor(np.asarray(task), device=self.device).long()
-        )
+        given = obs
+        obs = as_tensor(obs, torch.float32, self.device)
+        first = as_tensor(first, torch.bool, self.device)
+        task = None if task is None else as_tensor(task, torch.long, self.device)
         seq, pos = state.window.push(obs, first)
         if not c.mpc:
             with self._amp():
                 z = self.model.encode(self.model.observe(seq, pos)[:, 0], task)
                 a, mean_a, _ = self.model.pi(z, task)
-            return (mean_a if eval_mode else a).cpu().numpy()
+            return like_input(mean_a if eval_mode else a, given)
         state.horizon = torch.where(first, c.horizon, state.horizon)  # H_0 = H_base
         inputs = (seq, pos, state.horizon, state.prev_mean, first, task)
         if self.use_graph:
@@ -187,7 +186,7 @@ class TDMPC2:
             state.horizon = adaptive_horizon(
                 sigma_bar, c.horizon, c.horizon_max, c.horizon_tau, c.horizon_alpha
             )
-        return action.cpu().numpy()
+        return like_input(action, given)
 
     def _plan_body(self, inputs: tuple, eval_mode: bool, max_horizon: int | None):
         """Encode o_t and plan: (action [E, A], final mean [E, H_cap, A], sigma_bar [E])."""
@@ -374,6 +373,14 @@ class TDMPC2:
             + c.reward_coef * reward_loss
             + c.value_coef * value_loss
         )
+        termination_loss = torch.zeros((), device=action.device)
+        if c.episodic:  # ref: BCE of the termination logits of z_1..z_H against the flags
+            with self._amp():
+                logits = m.termination(zs[1:], task, logits=True)
+            termination_loss = F.binary_cross_entropy_with_logits(
+                logits.float(), terminated.float()
+            )
+            total = total + c.termination_coef * termination_loss
         total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(
             [p for g in self.optim.param_groups for p in g["params"]], c.grad_clip_norm
@@ -401,6 +408,7 @@ class TDMPC2:
             "value_loss": value_loss.detach(),
             "pi_loss": pi_loss.detach(),
             "total_loss": total.detach(),
+            "termination_loss": termination_loss.detach(),
             "grad_norm": grad_norm.detach(),
             "pi_scale": self.scale.value.detach().clone(),
         }

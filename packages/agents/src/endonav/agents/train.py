@@ -25,6 +25,7 @@ import torch
 from .buffer import ReplayBuffer, _atomic_dir
 from .checkpoint import CheckpointError, load_state, save_state
 from .config import SACConfig, TDMPC2Config
+from .loop import LoopSettings, TorchVecEnv, TrainingLoop, run_episodes
 from .sac import SAC
 from .tdmpc2 import TDMPC2
 
@@ -32,19 +33,15 @@ EVAL_SEED_OFFSET = 10**6
 
 
 def make_vector_env(env_id: str, num_envs: int, **env_kwargs) -> gym.vector.VectorEnv:
-    """A synchronous vector env whose sub-environments the trainer resets itself (so every
-    episode's reset seed is known, which makes runs resumable bit for bit)."""
+    """A synchronous vector env that autoresets in SAME_STEP mode (the training loop's
+    interface: `endonav.agents.loop`)."""
     return gym.make_vec(
         env_id,
         num_envs=num_envs,
         vectorization_mode="sync",
-        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.DISABLED},
+        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP},
         **env_kwargs,
     )
-
-
-def episode_seed(seed: int, env: int, episode: int) -> int:
-    return int(np.random.SeedSequence([seed, env, episode]).generate_state(1)[0])
 
 
 def make_agent(
@@ -63,7 +60,8 @@ def make_agent(
 
 
 class Trainer:
-    """Owns the environments, the agent and its replay buffer for one training run."""
+    """One training run on a Gymnasium task: the environments, the agent, its replay buffer
+    and the shared `TrainingLoop`, plus the curve and checkpoint files."""
 
     def __init__(
         self,
@@ -81,20 +79,21 @@ class Trainer:
         env_kwargs: dict | None = None,
         task_ids: np.ndarray | None = None,
         init_buffer: str | Path | None = None,
+        checkpoint_every: int = 0,
     ):
         """`task_ids` [num_envs]: the task (configuration) id of each environment, passed to the
         agent and stored with every transition. `init_buffer`: a saved (e.g. fused) buffer that
-        initialises the replay (PEF: a layer's agent starts from its children's fusion)."""
+        initialises the replay (PEF: a layer's agent starts from its children's fusion).
+        `checkpoint_every` (env steps, 0: only when asked): the loop's segment length; a
+        checkpoint is written at the end of each segment."""
         self.algo, self.env_id, self.seed, self.out = algo, env_id, seed, Path(out)
         self.num_envs, self.eval_every, self.eval_episodes = num_envs, eval_every, eval_episodes
         self.log = log
         self.env_kwargs = dict(env_kwargs or {})
         torch.manual_seed(seed)
-        self.envs = make_vector_env(env_id, num_envs, **self.env_kwargs)
-        space = self.envs.single_action_space
-        self.low, self.high = space.low.astype(np.float32), space.high.astype(np.float32)
-        obs_dim = int(np.prod(self.envs.single_observation_space.shape))
-        action_dim = int(np.prod(space.shape))
+        self.device = torch.device(device)
+        self.envs = TorchVecEnv(make_vector_env(env_id, num_envs, **self.env_kwargs), device)
+        obs_dim, action_dim = self.envs.obs_dim, self.envs.action_dim
         self.episode_length = (
             self.env_kwargs.get("max_episode_steps") or gym.spec(env_id).max_episode_steps or 1000
         )
@@ -110,126 +109,67 @@ class Trainer:
         if (self.buffer.obs_dim, self.buffer.action_dim) != (obs_dim, action_dim):
             raise ValueError(f"{init_buffer}: buffer spaces do not match {env_id}'s")
         self.task_ids = None if task_ids is None else np.asarray(task_ids, np.int32)
-        self.rng = np.random.Generator(np.random.PCG64(seed))
-        self.acting = self.agent.new_acting_state(num_envs)
-        self.step = 0  # environment steps taken (summed over environments)
-        self.episodes = np.zeros(num_envs, np.int64)  # episodes begun per environment
-        self.ep_return = np.zeros(num_envs)
-        self.ep_len = np.zeros(num_envs, np.int64)
-        self.update_credit = 0.0
-        self.pretrained = False
-        self.solved = False
-        self.next_eval = 0
         self.curve: list[dict] = []
-        self.horizon_sum, self.horizon_count = 0.0, 0
-        self.obs = self._reset(np.ones(num_envs, bool))
-        self.first = np.ones(num_envs, bool)
+        self.solved = False
+        self.target_return: float | None = None
+        settings = LoopSettings(
+            steps=0, eval_interval=eval_every, seed_steps=self.agent.seed_steps,
+            pretrain_updates=self.agent.seed_steps if algo == "tdmpc2" else 0,
+            utd=float(self.agent.cfg.utd), eval_at_start=True,
+            checkpoint_interval=checkpoint_every)
+        self.loop = TrainingLoop(
+            self.agent, self.envs, self.buffer, settings, seed, evaluate=self._evaluate,
+            on_segment_end=(lambda _: self.save_checkpoint()) if checkpoint_every else None,
+            on_episodes=self._episodes, task_ids=self.task_ids)
 
-    # --- environment plumbing -----------------------------------------------------------------
-    def _reset(self, mask: np.ndarray) -> np.ndarray:
-        seeds = [
-            episode_seed(self.seed, e, int(self.episodes[e])) if mask[e] else None
-            for e in range(self.num_envs)
-        ]
-        obs, _ = self.envs.reset(seed=seeds, options={"reset_mask": mask})
-        self.episodes[mask] += 1
-        return obs.astype(np.float32).reshape(self.num_envs, -1)
+    @property
+    def step(self) -> int:
+        """Environment steps taken (summed over environments)."""
+        return self.loop.state.env_steps
 
-    def _to_env(self, action: np.ndarray) -> np.ndarray:
-        return self.low + (action + 1.0) * 0.5 * (self.high - self.low)
+    @property
+    def acting(self):
+        return self.loop.acting
 
     # --- the loop --------------------------------------------------------------------------------
     def run(self, total_steps: int, progress=None, target_return: float | None = None) -> None:
         """Train until `total_steps` environment steps (or until an evaluation's mean return
         exceeds `target_return`)."""
-        agent = self.agent
-        while self.step < total_steps:
-            if self.step >= self.next_eval:
-                score = self.evaluate()
-                self.next_eval += self.eval_every
-                if target_return is not None and score > target_return:
-                    self.solved = True
-                    return
-            if self.step < agent.seed_steps:  # seed steps: uniform random actions
-                action = self.rng.uniform(-1, 1, (self.num_envs, agent.action_dim)).astype(
-                    np.float32
-                )
-            else:
-                action = agent.act(self.obs, self.first, self.acting, task=self.task_ids)
-                if hasattr(self.acting, "last_horizon"):  # log the horizon each env planned with
-                    self.horizon_sum += float(self.acting.last_horizon.float().sum())
-                    self.horizon_count += self.num_envs
-            next_obs, reward, term, trunc, _ = self.envs.step(self._to_env(action))
-            next_obs = next_obs.astype(np.float32).reshape(self.num_envs, -1)
-            self.buffer.add(self.obs, action, reward, next_obs, term, trunc, self.task_ids)
-            self.ep_return += reward
-            self.ep_len += 1
-            self.step += self.num_envs
-            done = np.asarray(term) | np.asarray(trunc)
-            for e in np.flatnonzero(done):
-                self._record(
-                    train_return=float(self.ep_return[e]), train_length=int(self.ep_len[e])
-                )
-            self.ep_return[done], self.ep_len[done] = 0.0, 0
-            if done.any():
-                next_obs[done] = self._reset(done)[done]
-            self.obs, self.first = next_obs, done
+        self.target_return = target_return
+        self.loop.s.steps = int(total_steps)
+        self.loop.s.stop_score = None
+        self.loop.progress = None if progress is None else (lambda lp: progress(lp.state.env_steps))
+        why = self.loop.run()
+        self.solved = why == "stop_score"
 
-            if self.step >= agent.seed_steps and len(self.buffer) > 0:  # (whole episodes)
-                n = 0
-                if not self.pretrained:  # TD-MPC2 ref: as many updates as seed steps, once
-                    n += agent.seed_steps if self.algo == "tdmpc2" else 0
-                    self.pretrained = True
-                self.update_credit += self.num_envs * agent.cfg.utd
-                n += int(self.update_credit)
-                self.update_credit -= int(self.update_credit)
-                for _ in range(n):
-                    self.last_losses = agent.update(self.buffer)
-            if progress is not None:
-                progress(self.step)
-        if self.step >= self.next_eval:
-            score = self.evaluate()
-            self.next_eval += self.eval_every
-            self.solved = target_return is not None and score > target_return
+    def _episodes(self, loop, returns, lengths, done) -> None:
+        d = done.cpu().numpy()
+        if d.any():
+            r, n = returns.cpu().numpy(), lengths.cpu().numpy()
+            for e in np.flatnonzero(d):
+                self._record(train_return=float(r[e]), train_length=int(n[e]))
 
     def _record(self, **row) -> None:
         self.curve.append({"step": self.step, **row})
 
-    @property
-    def at_episode_boundary(self) -> bool:
-        return bool(self.first.all())
+    def _evaluate(self, loop) -> float:
+        score = self.evaluate()
+        if self.target_return is not None and score > self.target_return:
+            loop.stopped = True
+        return score
 
     def evaluate(self) -> float:
         """Mean return over `eval_episodes` episodes (mean action / eval-mode planning), all
         environments in one batch, with fixed seeds so evaluations are comparable."""
         n = self.eval_episodes
-        envs = make_vector_env(self.env_id, n, **self.env_kwargs)
-        seeds = [episode_seed(self.seed + EVAL_SEED_OFFSET, e, 0) for e in range(n)]
-        obs, _ = envs.reset(seed=seeds)
-        state = self.agent.new_acting_state(n)
-        first, alive, total = np.ones(n, bool), np.ones(n, bool), np.zeros(n)
-        rng_state = torch.get_rng_state()  # evaluation must not perturb training's RNG
-        while alive.any():
-            if self.step < self.agent.seed_steps and self.step == 0:
-                action = np.zeros((n, self.agent.action_dim), np.float32)
-            else:
-                action = self.agent.act(
-                    obs.astype(np.float32).reshape(n, -1),
-                    first,
-                    state,
-                    task=None if self.task_ids is None else np.resize(self.task_ids, n),
-                    eval_mode=True,
-                )
-            obs, r, term, trunc, _ = envs.step(self._to_env(action))
-            total += r * alive
-            alive &= ~(np.asarray(term) | np.asarray(trunc))
-            first[:] = False
-        torch.set_rng_state(rng_state)
+        envs = TorchVecEnv(make_vector_env(self.env_id, n, **self.env_kwargs), self.device)
+        tasks = None if self.task_ids is None else np.resize(self.task_ids, n)
+        eps = run_episodes(self.agent, envs, n, self.seed + EVAL_SEED_OFFSET, task_ids=tasks)
         envs.close()
+        total = np.array([e["return"] for e in eps])
         mean = float(total.mean())
-        hz = self.horizon_sum / self.horizon_count if self.horizon_count else None
+        hz = self.loop.take_stats()["mean_horizon"]
         self._record(eval_return=mean, eval_return_std=float(total.std()), mean_horizon=hz)
-        self.horizon_sum, self.horizon_count = 0.0, 0
         self.log(f"step {self.step:>8d}  eval return {mean:9.2f} ± {total.std():.2f}")
         return mean
 
@@ -253,35 +193,26 @@ class Trainer:
             "env": self.env_id,
             "seed": self.seed,
             "steps": self.step,
+            "num_envs": self.num_envs,
             "config": dataclasses.asdict(self.agent.cfg),
             "curve": self.curve,
         }
         (self.out / "curve.json").write_text(json.dumps(meta, indent=1))
 
     def save_checkpoint(self, path: str | Path | None = None) -> Path:
-        """Everything needed to continue the run. Bit-identical resumption needs every
-        environment at an episode boundary (environment internals are not saved)."""
+        """Everything needed to continue the run: agent, optimisers, replay buffer (with its
+        in-flight fragments), loop counters and RNG states. It ends the loop's segment: the
+        next step begins a new one (environments reset with the segment's seed), which is what
+        a run resumed from this checkpoint does too."""
         path = Path(path or self.out / "checkpoint")
-        if not self.at_episode_boundary:
-            raise RuntimeError("checkpoint only at an episode boundary of every environment")
+        self.loop.segment_open = False
         tree = {
             "algo": self.algo,
             "env": self.env_id,
             "seed": self.seed,
             "config": dataclasses.asdict(self.agent.cfg),
             "agent": self.agent.state_dict(),
-            "acting": self.acting.state_dict(),
-            "trainer": {
-                "step": self.step,
-                "episodes": self.episodes.tolist(),
-                "update_credit": self.update_credit,
-                "pretrained": self.pretrained,
-                "next_eval": self.next_eval,
-                "curve": self.curve,
-                "horizon": [self.horizon_sum, self.horizon_count],
-                "rng": self.rng.bit_generator.state,
-            },
-            "torch_rng": torch.get_rng_state(),
+            "trainer": {"loop": self.loop.state_dict(), "curve": self.curve},
         }
         with _atomic_dir(path) as tmp:  # state and buffer replace the old checkpoint together
             save_state(tmp / "state", tree)
@@ -296,36 +227,30 @@ class Trainer:
                 f"{path}: holds a {tree['algo']} run on {tree['env']}, not "
                 f"{self.algo} on {self.env_id}"
             )
-        current = dataclasses.asdict(self.agent.cfg)
-        saved = _saved_config(tree["config"], current)
-        if _learning_config(saved) != _learning_config(current):
-            diff = sorted(
-                k for k in _learning_config({**saved, **current}) if saved.get(k) != current.get(k)
-            )
-            raise CheckpointError(
-                f"{path}: its config differs from the agent's ({', '.join(diff)})"
-            )
+        check_config(path, tree["config"], dataclasses.asdict(self.agent.cfg))
         self.agent.load_state_dict(tree["agent"])
-        self.acting.load_state_dict(tree["acting"])
-        t = tree["trainer"]
-        self.step, self.update_credit = t["step"], t["update_credit"]
-        self.episodes = np.array(t["episodes"], np.int64) - 1  # re-begin the same episodes
-        self.pretrained, self.next_eval, self.curve = t["pretrained"], t["next_eval"], t["curve"]
-        self.horizon_sum, self.horizon_count = t["horizon"]
-        self.rng.bit_generator.state = t["rng"]
+        self.curve = list(tree["trainer"]["curve"])
         self.buffer = ReplayBuffer.load(
             path / "buffer", capacity=self.buffer.capacity, device=self.buffer.device
         )
-        self.obs = self._reset(np.ones(self.num_envs, bool))
-        self.first = np.ones(self.num_envs, bool)
-        self.ep_return[:], self.ep_len[:] = 0.0, 0
-        torch.set_rng_state(tree["torch_rng"])
+        self.loop.buffer = self.buffer
+        self.loop.load_state_dict(tree["trainer"]["loop"])
+
+
+def check_config(path, saved: dict, current: dict) -> None:
+    """Refuse a checkpoint whose learning config differs from the agent's (naming the keys)."""
+    saved = _saved_config(saved, current)
+    if _learning_config(saved) != _learning_config(current):
+        diff = sorted(
+            k for k in _learning_config({**saved, **current}) if saved.get(k) != current.get(k)
+        )
+        raise CheckpointError(f"{path}: its config differs from the agent's ({', '.join(diff)})")
 
 
 SPEED_ONLY_FIELDS = ("compile", "cuda_graph")  # how the update runs, not what it computes
 # Learning fields added after checkpoints were first written, with the value that a checkpoint
 # without them ran with (so such a checkpoint loads into an agent with that value).
-ADDED_FIELDS = {"amp": "off"}
+ADDED_FIELDS = {"amp": "off", "episodic": False, "termination_coef": 1.0}
 
 
 def _learning_config(cfg: dict) -> dict:
@@ -413,6 +338,7 @@ def main(argv: list[str] | None = None) -> dict:
             buffer_device=args.buffer_device,
             log=progress.console.print,
             init_buffer=args.init_buffer,
+            checkpoint_every=args.checkpoint_every,
         )
         if args.resume:
             trainer.load_checkpoint(Path(args.out) / "checkpoint")
@@ -420,20 +346,14 @@ def main(argv: list[str] | None = None) -> dict:
             f"{args.algo} {args.env} seed {args.seed}", total=args.steps, completed=trainer.step
         )
         start = time.time()
-        every = args.checkpoint_every or args.steps
-        while trainer.step < args.steps and not trainer.solved:
-            trainer.run(
-                min(args.steps, (trainer.step // every + 1) * every),
-                progress=lambda s: progress.update(bar, completed=s),
-                target_return=args.stop_at_return,
-            )
-            trainer.write_curve()
-            if trainer.at_episode_boundary:
-                trainer.save_checkpoint()
+        trainer.run(
+            args.steps,
+            progress=lambda s: progress.update(bar, completed=s),
+            target_return=args.stop_at_return,
+        )
         wall = time.time() - start
-        if not any(r["step"] == trainer.step and "eval_return" in r for r in trainer.curve):
-            trainer.evaluate()  # the run always ends with an evaluation
-            trainer.write_curve()
+        trainer.write_curve()
+        trainer.save_checkpoint()
     trainer.buffer.flush()
     trainer.buffer.save(Path(args.out) / "buffer")
     evals = [r["eval_return"] for r in trainer.curve if "eval_return" in r]

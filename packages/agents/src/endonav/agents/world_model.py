@@ -37,6 +37,9 @@ class WorldModel(nn.Module):
         self._reward = mlp(za, 2 * [cfg.mlp_dim], bins)
         self._pi = mlp(cfg.latent_dim + task_dim, 2 * [cfg.mlp_dim], 2 * action_dim)
         self._Qs = QEnsemble(cfg.num_q, za, cfg.mlp_dim, bins, cfg.dropout)
+        self._termination = (
+            mlp(cfg.latent_dim + task_dim, 2 * [cfg.mlp_dim], 1) if cfg.episodic else None
+        )
         self.apply(init_weights)
         nn.init.zeros_(self._reward[-1].weight)  # ref: reward head starts at zero
         self._target_Qs = copy.deepcopy(self._Qs).requires_grad_(False)
@@ -48,7 +51,9 @@ class WorldModel(nn.Module):
 
     def model_parameters(self) -> list[nn.Parameter]:
         """Everything the world-model loss trains except the encoder group."""
-        return [*self._dynamics.parameters(), *self._reward.parameters(), *self._Qs.parameters()]
+        term = [] if self._termination is None else list(self._termination.parameters())
+        return [*self._dynamics.parameters(), *self._reward.parameters(), *term,
+                *self._Qs.parameters()]
 
     @property
     def total_params(self) -> int:
@@ -103,6 +108,14 @@ class WorldModel(nn.Module):
         """r_eta(z, a) as a scalar [...]."""
         c = self.cfg
         return two_hot_inv(self.reward(z, a, task), c.num_bins, c.vmin, c.vmax)
+
+    def termination(self, z: torch.Tensor, task: torch.Tensor | None = None,
+                    logits: bool = False) -> torch.Tensor:
+        """The predicted probability (or logit) that latent z is a terminal state [...]."""
+        if self._termination is None:
+            raise ValueError("termination head needs TDMPC2Config.episodic = True")
+        out = upcast(self._termination(self._with_task(z, task))).squeeze(-1)
+        return out if logits else torch.sigmoid(out)
 
     def pi(self, z: torch.Tensor, task: torch.Tensor | None = None):
         """pi_xi: tanh-squashed Gaussian policy prior. Returns (action, mean action, log_prob),

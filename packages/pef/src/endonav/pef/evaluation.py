@@ -18,8 +18,11 @@ import numpy as np
 import torch
 from scipy import stats
 
+from endonav.agents.loop import TorchVecEnv
+from endonav.agents.loop import run_episodes as agent_run_episodes
+
 from .agent import uses_task
-from .envs import EnvInterfaceError, check_info
+from .envs import EnvInterfaceError
 
 
 @dataclass
@@ -49,54 +52,30 @@ class Episode:
 
 
 def run_episodes(agent, env, episodes: int, seed: int) -> list[Episode]:
-    """Run exactly `episodes` evaluation episodes (the policy in eval mode). Each sub-environment
-    runs a fixed quota of episodes, so short (successful) episodes are not over-represented.
-    The environment and torch's generator (MPPI samples) are seeded with `seed`, torch's state
-    outside is left as it was: the same agent on the same seed scores the same."""
-    device = torch.device(getattr(agent, "device", "cpu"))
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        torch.manual_seed(seed)
-        return _run_episodes(agent, env, episodes, seed)
-
-
-def _run_episodes(agent, env, episodes: int, seed: int) -> list[Episode]:
-    n = env.num_envs
-    quota = np.full(n, episodes // n)
-    quota[: episodes % n] += 1
-    finished = np.zeros(n, np.int64)
-    dt = float(getattr(env, "metadata", {}).get("control_dt", 1.0))
-    obs, info = env.reset(seed=seed)
-    check_info(info, n, "reset()")
-    state = agent.new_acting_state(n)
-    first = np.ones(n, bool)
-    task = np.asarray(info["task_id"])
-    steps = np.zeros(n, np.int64)
-    out: list[Episode] = []
-    multi = uses_task(agent)
-    while (finished < quota).any():
-        action = agent.act(obs, first, state, task=task if multi else None, eval_mode=True)
-        obs, _, terminated, truncated, info = env.step(action)
-        steps += 1
-        ended = np.asarray(terminated) | np.asarray(truncated)
-        if ended.any():
-            fin = info.get("final_info")
-            if fin is None:
-                raise EnvInterfaceError("step(): an episode ended but info has no 'final_info' "
-                                        "(SAME_STEP autoreset is required)")
-            for e in np.flatnonzero(ended):
-                if finished[e] < quota[e]:
-                    out.append(Episode(
-                        config_index=int(fin["config_index"][e]), task_id=int(fin["task_id"][e]),
-                        success=bool(fin["success"][e]), steps=int(steps[e]),
-                        time_s=float(steps[e] * dt),
-                        initial_distance=float(fin["initial_distance"][e]),
-                        final_distance=float(fin["distance"][e]),
-                        extra_success={k[len("success_"):]: bool(fin[k][e]) for k in fin
-                                       if k.startswith("success_")}))
-                finished[e] += 1
-            steps[ended] = 0
-        first = ended
-        task = np.asarray(info["task_id"])
+    """Run exactly `episodes` evaluation episodes (the policy in eval mode) through the agents'
+    shared evaluation (`endonav.agents.loop.run_episodes`): each sub-environment runs a fixed
+    quota, so short (successful) episodes are not over-represented, and a sub-environment past
+    its quota is ignored. The environment and torch's generator (MPPI samples) are seeded with
+    `seed`, torch's state outside is left as it was: the same agent on the same seed scores the
+    same."""
+    tenv = env if isinstance(env, TorchVecEnv) else TorchVecEnv(env, getattr(agent, "device",
+                                                                              "cpu"))
+    dt = float(tenv.metadata.get("control_dt", 1.0))
+    rows = agent_run_episodes(agent, tenv, episodes, seed, task_from_info=uses_task(agent))
+    out = []
+    for r in rows:
+        missing = [k for k in ("config_index", "task_id", "success", "initial_distance",
+                               "distance") if k not in r]
+        if missing:
+            raise EnvInterfaceError(f"step(): an episode ended but its final_info lacks "
+                                    f"{missing} (SAME_STEP autoreset with the info keys of "
+                                    "endonav.pef.envs is required)")
+        out.append(Episode(
+            config_index=int(r["config_index"]), task_id=int(r["task_id"]),
+            success=bool(r["success"]), steps=int(r["steps"]), time_s=float(r["steps"] * dt),
+            initial_distance=float(r["initial_distance"]), final_distance=float(r["distance"]),
+            extra_success={k[len("success_"):]: bool(v) for k, v in r.items()
+                           if k.startswith("success_")}))
     return out
 
 

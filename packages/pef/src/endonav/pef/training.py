@@ -1,7 +1,7 @@
-"""The training loop shared by pyramid nodes and fine-tuning: act in a vector environment, store
-transitions, update at the agent's update-to-data ratio, evaluate every `eval_interval`
-environment steps (and at the end), keep the best-SR checkpoint, and stop at the step budget,
-the wall-clock budget or `stop_success_rate`."""
+"""pef's use of the shared training loop (`endonav.agents.loop.TrainingLoop`) for pyramid nodes
+and fine-tuning: act in a vector environment, store transitions, update at the update-to-data
+ratio, evaluate every `eval_interval` environment steps (and at the end), keep the best-SR
+checkpoint, and stop at the step budget, the wall-clock budget or `stop_success_rate`."""
 
 from __future__ import annotations
 
@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from endonav.agents.loop import LoopSettings as AgentLoopSettings
+from endonav.agents.loop import TorchVecEnv, TrainingLoop
+
 from . import agent as agents
-from .envs import check_info
 from .evaluation import metrics, run_episodes
 
 
@@ -29,6 +31,8 @@ class LoopSettings:
     pretrain_updates: int = 0  # one burst of updates when learning starts
     max_seconds: float | None = None  # wall-clock budget (fine-tuning), None: no limit
     eval_at_start: bool = False  # also evaluate before any training (fine-tuning: the baseline)
+    utd: float | None = None  # updates per env step summed over envs (None: the agent's)
+    checkpoint_interval: int = 0  # env steps per segment; a resumable checkpoint after each
 
 
 @dataclass
@@ -46,78 +50,61 @@ def evaluate_now(agent, eval_env, episodes: int, seed: int) -> dict:
     return {**metrics(eps).to_json(), "per_task": per_task}
 
 
+def make_loop(agent, env, eval_env, buffer, s: LoopSettings, seed: int, eval_seed: int,
+              save_best: Callable[[int, float], None], log: list[dict],
+              progress_file: Path | None = None, progress: dict | None = None,
+              on_segment_end: Callable[[TrainingLoop], None] | None = None) -> TrainingLoop:
+    """The shared loop wired for a node: SR evaluations appended to `log` (the best saved by
+    `save_best`), progress.json refreshed every 2 s."""
+    device = getattr(agent, "device", "cpu")
+    tenv = TorchVecEnv(env, device)
+    teval = TorchVecEnv(eval_env, device)
+    progress = dict(progress or {})
+    last = [time.time()]
+
+    def evaluate(loop: TrainingLoop) -> float:
+        row = evaluate_now(agent, teval, s.eval_episodes, eval_seed)
+        st = loop.state
+        log.append({"env_steps": st.env_steps, "updates": st.updates,
+                    "train_s": st.train_seconds, **loop.take_stats(), **row})
+        best = max((r["sr"] for r in log[:-1]), default=-1.0)
+        if row["sr"] > best:  # keep the best-SR checkpoint (paper, section "Evaluation")
+            save_best(st.env_steps, row["sr"])
+        return row["sr"]
+
+    def report(loop: TrainingLoop) -> None:
+        if progress_file is None or time.time() - last[0] <= 2.0:
+            return
+        best = max((r["sr"] for r in log), default=None)
+        progress.update(env_steps=loop.state.env_steps, best_sr=best, updated=time.time(),
+                        pid=os.getpid(), host=socket.gethostname())
+        from .node import write_json_atomic
+
+        write_json_atomic(progress_file, progress)
+        last[0] = time.time()
+
+    settings = AgentLoopSettings(
+        steps=int(s.steps), eval_interval=int(s.eval_interval), seed_steps=int(s.seed_steps),
+        pretrain_updates=int(s.pretrain_updates),
+        utd=float(s.utd if s.utd is not None else agent.cfg.utd),
+        max_seconds=s.max_seconds, eval_at_start=s.eval_at_start,
+        checkpoint_interval=int(s.checkpoint_interval),
+        stop_score=float(s.stop_success_rate))
+    loop = TrainingLoop(agent, tenv, buffer, settings, seed, evaluate=evaluate,
+                        on_segment_end=on_segment_end, progress=report,
+                        task_from_info=agents.uses_task(agent))
+    loop.min_size = min(agent.cfg.batch_size, buffer.capacity)
+    return loop
+
+
 def train_loop(agent, env, eval_env, buffer, s: LoopSettings, rng: np.random.Generator,
                seed: int, eval_seed: int, save_best: Callable[[int, float], None],
                progress_file: Path | None = None, progress: dict | None = None) -> LoopResult:
-    t0 = time.time()
-    eval_time = 0.0  # evaluation is not training time (the paper's fine-tuning minutes)
-    n, act_dim = env.num_envs, int(env.single_action_space.shape[0])
-    multi = agents.uses_task(agent)
-    obs, info = env.reset(seed=seed)
-    check_info(info, n, "reset()")
-    task = np.asarray(info["task_id"])
-    first = np.ones(n, bool)
-    acting = agent.new_acting_state(n)
-    min_size = min(agent.cfg.batch_size, buffer.capacity)
-    pretrained, due = False, 0.0
-    env_steps, next_eval, updates = 0, int(s.eval_interval), 0
-    best_sr, log = -1.0, []
-    progress = dict(progress or {})
-    last_progress = time.time()
-
-    def evaluate():
-        nonlocal best_sr, eval_time
-        te = time.time()
-        row = evaluate_now(agent, eval_env, s.eval_episodes, eval_seed)
-        eval_time += time.time() - te
-        log.append({"env_steps": env_steps, "updates": updates,
-                    "train_s": time.time() - t0 - eval_time, **row})
-        if row["sr"] > best_sr:  # keep the best-SR checkpoint (paper, section "Evaluation")
-            best_sr = row["sr"]
-            save_best(env_steps, row["sr"])
-        return row["sr"]
-
-    if s.eval_at_start:
-        evaluate()
-    while env_steps < s.steps:
-        if s.max_seconds is not None and time.time() - t0 - eval_time >= s.max_seconds:
-            break
-        if env_steps < s.seed_steps:
-            action = rng.uniform(-1.0, 1.0, (n, act_dim)).astype(np.float32)
-        else:
-            action = agent.act(obs, first, acting, task=task if multi else None)
-        next_obs, reward, terminated, truncated, info = env.step(action)
-        ended = np.asarray(terminated) | np.asarray(truncated)
-        successor = next_obs
-        if ended.any():  # SAME_STEP autoreset: the true successor is the final observation
-            successor = np.array(next_obs, copy=True)
-            successor[ended] = np.asarray(info["final_obs"])[ended]
-        buffer.add(obs, action, reward, successor, terminated, truncated, task_id=task)
-        obs, first, task = next_obs, ended, np.asarray(info["task_id"])
-        env_steps += n
-        if env_steps >= s.seed_steps and len(buffer) >= min_size:
-            if not pretrained:  # ref TD-MPC2: one burst of updates on the seed (or fused) data
-                k, pretrained = max(s.pretrain_updates, 1), True
-            else:
-                due += agent.cfg.utd * n
-                k = int(due)
-                due -= k
-            for _ in range(k):
-                agent.update(buffer)
-            updates += k
-        if env_steps >= next_eval or env_steps >= s.steps:
-            sr = evaluate()
-            while next_eval <= env_steps:
-                next_eval += int(s.eval_interval)
-            if sr >= float(s.stop_success_rate):
-                break
-        if progress_file is not None and time.time() - last_progress > 2.0:
-            progress.update(env_steps=env_steps, best_sr=best_sr if best_sr >= 0 else None,
-                            updated=time.time(), pid=os.getpid(), host=socket.gethostname())
-            from .node import write_json_atomic
-
-            write_json_atomic(progress_file, progress)
-            last_progress = time.time()
-    if not log or log[-1]["env_steps"] != env_steps:  # stopped by the clock: a last evaluation
-        evaluate()
-    return LoopResult(log, env_steps, updates, time.time() - t0 - eval_time)
+    """Train one agent to its budget through the shared loop (not resumable: see node.py for
+    the resumable form). `rng` is unused (kept for callers); the loop's generators are torch's."""
+    log: list[dict] = []
+    loop = make_loop(agent, env, eval_env, buffer, s, seed, eval_seed, save_best, log,
+                     progress_file, progress)
+    loop.run()
+    st = loop.state
+    return LoopResult(log, st.env_steps, st.updates, st.train_seconds)
