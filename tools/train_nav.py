@@ -118,7 +118,6 @@ def main(argv=None) -> int:
                                   "extra": {"env_steps": env_steps, "sr": sr}})
 
     deadline = time.time() + 60 * args.minutes
-    stop = {"now": False}
 
     def segment_end(loop) -> None:
         t = time.time()
@@ -131,7 +130,6 @@ def main(argv=None) -> int:
         print(f"[train_nav] checkpoint at {loop.state.env_steps} env steps "
               f"({time.time() - t:.1f} s)", flush=True)
         if time.time() > deadline:
-            stop["now"] = True
             loop.s.steps = loop.state.env_steps  # end the call here
 
     settings = LoopSettings(steps=args.steps, eval_interval=args.eval_interval,
@@ -145,7 +143,7 @@ def main(argv=None) -> int:
         loop.s.seed_steps = agent.seed_steps
         print(f"[train_nav] resumed at {loop.state.env_steps} env steps", flush=True)
     print(f"[train_nav] {len(configs)} configurations, {args.num_envs} envs, built in "
-          f"{build_s:.1f} s; {args.algo} {sum(p.numel() for p in agent.model.parameters()) if hasattr(agent, 'model') else 0} params", flush=True)
+          f"{build_s:.1f} s; {args.algo}", flush=True)
     t = time.time()
     steps0 = loop.state.env_steps
     loop.run()

@@ -270,7 +270,7 @@ class TrainingLoop:
         done = term | trunc
         self.ep_return += reward.to(self.ep_return.device)
         self.ep_len += 1
-        success = info.get("final_info", {}).get("success") if "final_info" in info else None
+        success = info.get("final_info", {}).get("success")
         succ = term if success is None else success.to(self.device).bool() & done
         self.stats += torch.stack([done.sum(), (self.ep_return * done).sum(),
                                    succ.sum()]).float()

@@ -15,7 +15,6 @@ from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import torch
 from scipy import stats
 
 from endonav.agents.loop import TorchVecEnv
