@@ -40,7 +40,14 @@ NAV_TDMPC2 = {"episodic": True, "batch_size": 4096, "utd": 1 / 64, "seed_steps":
               "buffer_size": 4_000_000, "amp": "bf16"}
 
 
+STAND_IN = "stand-in"  # --data value: pef's 2D point-reaching stand-in (ten vasculatures)
+
+
 def configurations(data: str, split: str, tasks: list[str], count: int | None) -> list[dict]:
+    if data == STAND_IN:
+        ids = [f"v{i}" for i in range(count or 10)]
+        return [{"vasculature": v, "task": t, "task_id": TASKS.index(t)} for t in tasks
+                for v in ids]
     from endonav.pef.patient_cache import LiteDataset
 
     try:
@@ -55,6 +62,10 @@ def configurations(data: str, split: str, tasks: list[str], count: int | None) -
 
 
 def factory(data: str):
+    if data == STAND_IN:
+        from endonav.pef.stand_in import make_env
+
+        return make_env
     if (Path(data) / "patients-lite").is_dir():
         from endonav.pef.patient_cache import make_env
     else:
@@ -80,6 +91,12 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--stand-in", action="append", default=[], metavar="KEY=VALUE",
+                   help="PointReachVectorEnv settings with --data stand-in (radius, distance, "
+                        "speed)")
+    p.add_argument("--policy", choices=["agent", "random", "scripted"], default="agent",
+                   help="random / scripted: evaluate that reference policy with the same "
+                        "protocol (OUT/reference-POLICY.json) instead of training")
     p.add_argument("--out", required=True)
     args = p.parse_args(argv)
     out = Path(args.out)
@@ -92,11 +109,15 @@ def main(argv=None) -> int:
         cfg = cfg.replace(num_tasks=len(TASKS))
     configs = configurations(args.data, args.split, args.task, args.vasculatures)
     make_env = factory(args.data)
-    kw = {"dataset": args.data, "device": args.device, "devices": args.devices}
+    kw = ({k: float(v) for k, v in (a.split("=", 1) for a in args.stand_in)}
+          if args.data == STAND_IN else
+          {"dataset": args.data, "device": args.device, "devices": args.devices})
     t0 = time.time()
     env = make_env(configs, "train", args.seed, args.num_envs, **kw)
     eval_env = make_env(configs, "test", args.seed + 1, args.eval_envs, **kw)
     build_s = time.time() - t0
+    if args.policy != "agent":
+        return reference(args, out, eval_env, build_s)
     obs_dim = int(env.single_observation_space.shape[0])
     act_dim = int(env.single_action_space.shape[0])
     agent = make_agent(args.algo, obs_dim, act_dim, 200, cfg, args.device)
@@ -135,7 +156,8 @@ def main(argv=None) -> int:
     settings = LoopSettings(steps=args.steps, eval_interval=args.eval_interval,
                             eval_episodes=args.eval_episodes, stop_success_rate=101.0,
                             seed_steps=agent.seed_steps if tree is None else 0,
-                            pretrain_updates=64, checkpoint_interval=args.segment)
+                            pretrain_updates=64, checkpoint_interval=args.segment,
+                            eval_at_start=True)
     loop = make_loop(agent, env, eval_env, buffer, settings, args.seed, args.seed + 7919,
                      save_best, log, on_segment_end=segment_end)
     if tree is not None:
@@ -153,6 +175,51 @@ def main(argv=None) -> int:
           f"({rate:.0f} env steps/s, evaluations included); best SR "
           f"{max((r['sr'] for r in log), default=None)}", flush=True)
     write_curve(out, args, log, cfg)
+    return 0
+
+
+class ReferencePolicy:
+    """A reference policy (devicesim.scripted: random or scripted) behind the agents' acting
+    interface, so that it is evaluated by the same `run_episodes` as a trained agent."""
+
+    def __init__(self, name: str, tenv, seed: int) -> None:
+        self.name, self.tenv = name, tenv
+        self.device = tenv.device
+        self.gen = torch.Generator(device="cpu").manual_seed(seed)
+        if name == "scripted":
+            from endonav.devicesim.scripted import ScriptedPolicy
+
+            if tenv.native is None:
+                raise SystemExit("--policy scripted needs the navigation environment "
+                                 "(a vessel-builder dataset or its lite copy)")
+            self.scripted = ScriptedPolicy(seed=seed)
+
+    def new_acting_state(self, n: int) -> None:
+        return None
+
+    def act(self, obs, first, state, task=None, eval_mode=True) -> torch.Tensor:
+        if self.name == "scripted":
+            return self.scripted(obs, self.tenv.native).to(self.device)
+        a = torch.rand((self.tenv.num_envs, self.tenv.action_dim), generator=self.gen)
+        return (a * 2.0 - 1.0).to(self.device)
+
+
+def reference(args, out: Path, eval_env, build_s: float) -> int:
+    """Evaluate the random or scripted policy on the held-out evaluation episodes."""
+    from endonav.agents.loop import TorchVecEnv
+    from endonav.pef.training import evaluate_now
+
+    tenv = TorchVecEnv(eval_env, args.device)
+    t = time.time()
+    row = evaluate_now(ReferencePolicy(args.policy, tenv, args.seed), tenv, args.eval_episodes,
+                       args.seed + 7919)
+    doc = {"task": args.task, "policy": args.policy, "devices": args.devices,
+           "split": args.split, "episodes": args.eval_episodes, "seed": args.seed,
+           "card": torch.cuda.get_device_name() if torch.cuda.is_available() else "cpu",
+           "seconds": round(time.time() - t, 1), **row}
+    (out / f"reference-{args.policy}.json").write_text(json.dumps(doc, indent=1))
+    print(f"[train_nav] {args.policy} policy on {args.task}: SR {row['sr']} "
+          f"(built in {build_s:.1f} s, evaluated in {doc['seconds']} s)", flush=True)
     return 0
 
 
