@@ -8,6 +8,7 @@ setting and its default is documented in the package README ("Experiment configs
 from __future__ import annotations
 
 import copy
+import math
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -30,7 +31,12 @@ TRAINING_DEFAULTS: dict[str, Any] = {
     "eval_num_envs": 1,  # parallel evaluation environments (endonav choice)
     "keep_whole_fusion": True,  # replay capacity >= fused size + budget: nothing is dropped
     "pretrain_updates": None,  # updates on the initial data; None: seed_steps * utd (ref)
+    "utd": None,  # updates per env step summed over envs; None: the agent config's `utd`
+    "checkpoint_interval": 0,  # env steps per resumable segment of a node; 0: none (endonav)
 }
+# Settings whose default leaves training as it is without them: a node's spec holds them only
+# when set to something else, so nodes that do not set them keep their hashes.
+NEUTRAL_TRAINING: dict[str, Any] = {"utd": None, "checkpoint_interval": 0}
 METHOD_KINDS = ("pyramid", "direct")
 
 
@@ -73,10 +79,10 @@ class Experiment:
         unknown = set(t) - set(TRAINING_DEFAULTS)
         if unknown:
             raise ExperimentError(f"{self.path}: unknown training settings {sorted(unknown)}")
-        for k in ("steps", "eval_interval", "eval_episodes", "episode_length", "num_envs",
-                  "eval_num_envs"):
-            t[k] = int(t[k])
-        return t
+        where = f"{self.path}: training setting of method {method.name!r}, layer {layer}"
+        t = check_training(t, where)
+        return {k: v for k, v in t.items()
+                if not (k in NEUTRAL_TRAINING and v == NEUTRAL_TRAINING[k])}
 
     def agent_for(self, method: Method) -> dict:
         table = {**self.agents.get(method.agent, {}), **method.agent_overrides}
@@ -131,6 +137,42 @@ class Experiment:
     def test_pyramid(self) -> Pyramid:
         """The pyramid's dimensions with the evaluation's values (e.g. unseen vasculatures)."""
         return self.pyramid.replace_values(self.evaluation.get("values", {}))
+
+
+def check_training(t: dict, where: str) -> dict:
+    """Training settings with their types checked (a bad one raises naming `where` and the
+    key); integer settings come back as int."""
+
+    def fail(key: str, what: str):
+        raise ExperimentError(f"{where} {key!r} = {t[key]!r}: {what}")
+
+    def integer(key: str, least: int) -> int:
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v):
+            fail(key, "must be an integer")
+        if v < least:
+            fail(key, f"must be >= {least}")
+        return int(v)
+
+    def number(key: str) -> float:
+        v = t[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            fail(key, "must be a number")
+        return v
+
+    out = dict(t)
+    for key, least in (("steps", 1), ("eval_interval", 1), ("eval_episodes", 1),
+                       ("episode_length", 1), ("num_envs", 1), ("eval_num_envs", 1),
+                       ("checkpoint_interval", 0)):
+        out[key] = integer(key, least)
+    if out["pretrain_updates"] is not None:
+        integer("pretrain_updates", 0)  # kept as written: it is part of the hash
+    number("stop_success_rate")
+    if out["utd"] is not None and number("utd") <= 0:
+        fail("utd", "must be > 0 (or left out: the agent config's utd)")
+    if not isinstance(out["keep_whole_fusion"], bool):
+        fail("keep_whole_fusion", "must be true or false")
+    return out
 
 
 @dataclass

@@ -2,7 +2,8 @@
 resumable; the final evaluation of every method; progress and status.
 
 Rerunning after a crash, a kill -9 or an edited later layer trains only nodes that are missing,
-fail their checksums, or are stale (a parent was retrained since)."""
+fail their checksums, or are stale (a parent was retrained since); a node cut while training
+with `checkpoint_interval` set continues from its last segment (see node.py)."""
 
 from __future__ import annotations
 
@@ -161,7 +162,7 @@ def status(exp: Experiment, root: str | Path, verify: bool = False) -> list[dict
         st = store.state(n.hash, n.parents, verify=verify)
         row = {"method": n.method, "layer": n.layer, "label": n.label, "hash": n.hash,
                "status": st.status, "reason": st.reason, "steps": n.steps}
-        if st.status == "running":
+        if st.progress is not None:  # running, or pending with a resumable checkpoint
             row["progress"] = st.progress.get("env_steps", 0) / max(n.steps, 1)
         if st.status == "done":
             meta = json.loads((store.path(n.hash) / "metadata.json").read_text())
