@@ -4,7 +4,8 @@
 #   carry .device/partN .device/base .whl .cache/warp-cuda out/ds40-lite
 #   source .device/base/install.sh && PARTS="bench jobs" JOBS="..." bash tools/bench/gpu_learn.sh
 # PARTS: any of "bench" (tools/bench/train_throughput.py rows, alone on the card) and "jobs".
-# JOBS: ';'-separated "NAME: tools/train_nav.py arguments" runs, side by side on the card, each
+# JOBS: ';'-separated "NAME: tools/train_nav.py arguments" runs (or JOBS_FILE: one per line,
+# '#' comments), side by side on the card, each
 # in /tmp/learn-NAME on the machine (a later call on the warm machine resumes them there); a
 # job whose arguments say --policy evaluates a reference policy instead. SLIM: job names whose
 # best checkpoint comes back as a bf16 model (no optimiser, no target Qs) in $OUT/model-NAME.
@@ -38,6 +39,9 @@ if [[ " $PARTS " == *" bench "* ]]; then
     --set adaptive_horizon=false --set num_samples=256 --set iterations=4 --set num_elites=32 \
     --set num_pi_trajs=12
   bench sac --algo sac --num-envs 256 1024 --seconds 8 --tf32
+fi
+if [ -n "${JOBS_FILE:-}" ]; then
+  JOBS=$(grep -v '^ *#' "$JOBS_FILE" | grep ':' | paste -sd ';')
 fi
 if [[ " $PARTS " == *" jobs "* && -n "${JOBS:-}" ]]; then
   left=$((LIMIT - SECONDS - 50))
