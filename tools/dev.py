@@ -5,7 +5,8 @@ Needs nothing but Python 3.11+. On first use it creates ``.venv/`` in the reposi
 installs every package under ``packages/`` (editable, with its test extras); it reinstalls only
 when a ``pyproject.toml`` changes.
 
-    python3 tools/dev.py demo          # the main job on a small built-in default (CPU only)
+    python3 tools/dev.py demo          # the shipped controller in the simulator (CPU only)
+    python3 tools/dev.py demo --help   # its options (--out, --patients, --planner, ...)
     python3 tools/dev.py test          # every test (CPU); extra arguments go to pytest
     python3 tools/dev.py test --slow   # also the slow learning checks
     python3 tools/dev.py run CMD ...   # run any command inside the environment
@@ -91,16 +92,10 @@ def main(argv: list[str]) -> int:
     if cmd == "setup":
         return 0
     if cmd == "demo":
-        # 1. patients: a small synthetic dataset, its table and pictures (~10 s);
-        # 2. the PEF experiment `demo`: pyramid, baselines, evaluation, report (~3 min on 2
-        #    cores; pef's stand-in environment). A rerun reuses the finished nodes.
-        out = Path(rest[0]) if rest else ROOT / "out" / "demo"
-        rc = subprocess.call([py, "-m", "endonav.vessel_builder.demo", "--out", str(out)],
-                             env=_env())
-        if rc != 0:
-            return rc
-        return subprocess.call([py, "-m", "endonav.pef.cli", "run", "demo", "--root",
-                                str(out / "pef")], env=_env())
+        # the shipped TD-MPC2 controller on three of its training patients (built here, ~5 s
+        # each), one episode per patient and task in the simulator, its SR/PT/PR table and
+        # an animated picture of one episode (endonav.pef.showcase); arguments go to it
+        return subprocess.call([py, "-m", "endonav.pef.showcase", *rest], cwd=ROOT, env=_env())
     if cmd == "test":
         args = list(rest)
         if "--slow" in args:
