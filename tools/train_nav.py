@@ -151,7 +151,7 @@ def main(argv=None) -> int:
         print(f"[train_nav] checkpoint at {loop.state.env_steps} env steps "
               f"({time.time() - t:.1f} s)", flush=True)
         if time.time() > deadline:
-            loop.s.steps = loop.state.env_steps  # end the call here
+            loop.stop_requested = True  # end the call here (the next call resumes)
 
     settings = LoopSettings(steps=args.steps, eval_interval=args.eval_interval,
                             eval_episodes=args.eval_episodes, stop_success_rate=101.0,

@@ -10,7 +10,8 @@
 # job whose arguments say --policy evaluates a reference policy instead. SLIM: job names whose
 # best checkpoint comes back as a bf16 model (no optimiser, no target Qs) in $OUT/model-NAME.
 # Logs, curves and references come back in $OUT/results.tgz.
-# LIMIT (s, default 590): the whole command; BENCH_LIMIT: seconds for the bench part.
+# LIMIT (s, default 590): the whole command; BENCH_LIMIT: seconds for the bench part; BENCH_ONLY:
+# the names of the bench rows to run (default all).
 set -u
 LIMIT=${LIMIT:-590}
 R=/tmp/gpu-results
@@ -25,6 +26,7 @@ export PYTHONUNBUFFERED=1
 filt() { grep -v '^Module\|^Warp\|^   '; }
 bench() {  # one train_throughput.py invocation, its table appended to bench.txt
   local name=$1; shift
+  [[ -n "${BENCH_ONLY:-}" && " $BENCH_ONLY " != *" $name "* ]] && return
   timeout $((BENCH_END - SECONDS > 5 ? BENCH_END - SECONDS : 5)) python3 \
     tools/bench/train_throughput.py --data out/ds40-lite --out "$R/bench-$name.json" "$@" 2>&1 \
     | filt | tee -a "$R/bench.txt" | tail -n 5
@@ -33,6 +35,7 @@ if [[ " $PARTS " == *" bench "* ]]; then
   BENCH_END=$((SECONDS + ${BENCH_LIMIT:-200}))
   bench paper-fp32 --algo tdmpc2 --num-envs 256 --seconds 8 --profile 4
   bench paper-bf16 --algo tdmpc2 --num-envs 64 256 1024 --seconds 8 --profile 4 --tf32 --amp bf16
+  bench paper-bf16-1024 --algo tdmpc2 --num-envs 1024 --seconds 8 --profile 4 --tf32 --amp bf16
   bench fixedh-bf16 --algo tdmpc2 --num-envs 1024 --seconds 8 --profile 4 --tf32 --amp bf16 \
     --set adaptive_horizon=false
   bench learncfg-bf16 --algo tdmpc2 --num-envs 1024 --seconds 8 --profile 4 --tf32 --amp bf16 \
@@ -45,7 +48,7 @@ if [ -n "${JOBS_FILE:-}" ]; then
 fi
 if [[ " $PARTS " == *" jobs "* && -n "${JOBS:-}" ]]; then
   left=$((LIMIT - SECONDS - 50))
-  mins=$(python3 -c "print(max(0.3, ($left - 75) / 60))")
+  mins=$(python3 -c "print(max(0.3, ($left - 150) / 60))")
   IFS=';' read -ra J <<< "$JOBS"
   names=()
   for j in "${J[@]}"; do

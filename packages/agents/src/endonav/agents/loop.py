@@ -175,6 +175,7 @@ class TrainingLoop:
         self.acting = agent.new_acting_state(n)
         self.min_size = 1
         self.stopped = False  # an evaluation reached stop_score
+        self.stop_requested = False  # set by a hook (e.g. at a segment end): return, no evaluation
         self.last_losses: dict | None = None
         self.best_score = -math.inf
         # device accumulators of the training episodes (read at evaluations: no per-step sync)
@@ -212,8 +213,9 @@ class TrainingLoop:
     # --- the loop ------------------------------------------------------------------------------
     def run(self, until: int | None = None) -> str:
         """Step until the budget (or `until` env steps) is reached; returns why it stopped:
-        "budget", "until", "stop_score" or "clock". Evaluates at every `eval_interval` and
-        once more when the budget is reached."""
+        "budget", "until", "stop_score", "clock" or "requested" (a hook set `stop_requested`;
+        the run returns at once, without a last evaluation, and a later `run` goes on from
+        there). Evaluates at every `eval_interval` and once more when the budget is reached."""
         st, s = self.state, self.s
         agent, n = self.agent, self.env.num_envs
         until = s.steps if until is None else min(until, s.steps)
@@ -251,6 +253,10 @@ class TrainingLoop:
                     bank()
                     self.on_segment_end(self)
                     clock[0] = time.time()
+            if self.stop_requested:
+                self.stop_requested = False
+                bank()
+                return "requested"
             if self.progress is not None:
                 self.progress(self)
 
