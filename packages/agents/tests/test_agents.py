@@ -1,5 +1,7 @@
 """The agents act on batches of environments and learn from a replay buffer."""
 
+import copy
+
 import numpy as np
 import torch
 
@@ -75,6 +77,28 @@ def test_multitask_tdmpc2_updates_with_task_ids_and_lstm():
     assert not torch.equal(emb, agent.model._task_emb.weight)  # the embedding learns
     a = agent.act(np.zeros((2, 3)), np.ones(2, bool), agent.new_acting_state(2), task=[0, 1])
     assert a.shape == (2, 2)
+
+
+def test_multitask_tdmpc2_state_carries_the_policy_gradient_on_the_task_embedding():
+    # the policy loss leaves a gradient on the task embedding that adds to the next update:
+    # a copy restored from state_dict() must make the same next update as the original
+    cfg = tiny_tdmpc2(num_tasks=2)
+    buf = random_buffer(task=True)
+    a = TDMPC2(cfg, obs_dim=3, action_dim=2, episode_length=25)
+    a.update(buf)
+    state = copy.deepcopy(a.state_dict())  # (as saved: no tensor shared with `a`)
+    assert set(state["grads"]) == {"_task_emb.weight"}
+    assert float(state["grads"]["_task_emb.weight"].abs().sum()) > 0
+    b, c = (TDMPC2(cfg, obs_dim=3, action_dim=2, episode_length=25) for _ in range(2))
+    b.load_state_dict(copy.deepcopy(state))
+    c.load_state_dict({k: v for k, v in copy.deepcopy(state).items() if k != "grads"})
+    assert c.model._task_emb.weight.grad is None
+    for agent in (a, b, c):
+        buf.rng.manual_seed(7)
+        torch.manual_seed(7)
+        agent.update(buf)
+    assert torch.equal(a.model._task_emb.weight, b.model._task_emb.weight)
+    assert not torch.equal(a.model._task_emb.weight, c.model._task_emb.weight)
 
 
 def test_sac_evaluates_with_the_mean_action_and_explores_in_training():

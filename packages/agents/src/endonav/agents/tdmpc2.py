@@ -415,16 +415,30 @@ class TDMPC2:
 
     # --- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:
+        """Everything a resumed run needs: the world model, both optimisers, the Q scale, the
+        update count and the gradients an update leaves behind ("grads": the policy loss
+        reaches the task embedding, as in the reference, and its gradient adds to the next
+        world-model update; no optimiser step clears it)."""
         return {
             "model": self.model.state_dict(),
             "optim": self.optim.state_dict(),
             "pi_optim": self.pi_optim.state_dict(),
             "scale": self.scale.state_dict(),
             "num_updates": self.num_updates,
+            "grads": {k: p.grad.detach().clone() for k, p in self.model.named_parameters()
+                      if p.grad is not None},
         }
 
     def load_state_dict(self, state: dict) -> None:
+        """The inverse of `state_dict` (a state without "grads" leaves no gradients)."""
         self.model.load_state_dict(state["model"])
+        params = dict(self.model.named_parameters())
+        grads = dict(state.get("grads") or {})
+        unknown = sorted(set(grads) - set(params))
+        if unknown:
+            raise ValueError(f"TD-MPC2 state: gradients of parameters the model lacks: {unknown}")
+        for k, p in params.items():
+            p.grad = grads[k].to(p.device, p.dtype).clone() if k in grads else None
         self.optim.load_state_dict(state["optim"])
         self.pi_optim.load_state_dict(state["pi_optim"])
         self.scale.load_state_dict(state["scale"])

@@ -347,7 +347,7 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
     def segment_end(loop) -> None:
         _save_partial(part, spec, h, store, loop, buffer, out / "checkpoint", {
             "kind": kind, "config": agents.config_dict(cfg), "agent": agent.state_dict(),
-            "grads": _leftover_grads(agent), "loop": loop.state_dict(), "log": log,
+            "loop": loop.state_dict(), "log": log,
             "initial_transitions": n_init,
             "capacity": int(buffer.capacity), "wall_s": past["wall_s"] + time.time() - t_start,
             "resumed_at": past["resumed_at"]})
@@ -402,29 +402,8 @@ def _save_partial(part: Path, spec: dict, h: str, store: NodeStore, loop, buffer
             "parents": {p: store.output_digest(p) for p in spec["parents"]}})
 
 
-PARTIAL_STATE_KEYS = ("kind", "config", "agent", "grads", "loop", "log",
+PARTIAL_STATE_KEYS = ("kind", "config", "agent", "loop", "log",
                       "initial_transitions", "capacity", "wall_s", "resumed_at")
-
-
-def _parameters(agent) -> dict[str, torch.nn.Parameter]:
-    return {f"{attr}.{name}": p for attr, mod in vars(agent).items()
-            if isinstance(mod, torch.nn.Module) for name, p in mod.named_parameters()}
-
-
-def _leftover_grads(agent) -> dict[str, torch.Tensor]:
-    """Gradients an update leaves on parameters that its optimiser steps do not clear. TD-MPC2's
-    policy loss reaches the task embedding (as in the reference), whose gradient then adds to
-    the next world-model update; `agent.state_dict()` does not hold it, so the checkpoint does."""
-    return {k: p.grad for k, p in _parameters(agent).items() if p.grad is not None}
-
-
-def _restore_grads(agent, grads: dict) -> None:
-    params = _parameters(agent)
-    unknown = sorted(set(grads) - set(params))
-    if unknown:
-        raise CheckpointError(f"gradients of parameters the agent lacks: {unknown}")
-    for k, g in grads.items():
-        params[k].grad = g.to(params[k].device, params[k].dtype).clone()
 
 
 def _load_partial(part: Path, h: str, agent, cfg, device) -> tuple[dict, ReplayBuffer]:
@@ -437,10 +416,9 @@ def _load_partial(part: Path, h: str, agent, cfg, device) -> tuple[dict, ReplayB
             raise CheckpointError(f"state lacks {missing}")
         check_config(part, tree["config"], agents.config_dict(cfg))
         agent.load_state_dict(agents._to_device(tree["agent"], device))
-        _restore_grads(agent, tree["grads"])
         buffer = ReplayBuffer.load(part / "buffer", capacity=int(tree["capacity"]),
                                    device="auto", seed=None, verify=True)
-    except (CheckpointError, BufferFileError, KeyError, RuntimeError) as err:
+    except (CheckpointError, BufferFileError, KeyError, ValueError, RuntimeError) as err:
         raise NodeFileError(f"{part}: cannot resume from it ({err}){refuse}") from None
     return tree, buffer
 
