@@ -95,13 +95,7 @@ class NodeStore:
         return self.nodes / h
 
     def done_marker(self, h: str) -> dict | None:
-        f = self.path(h) / "DONE.json"
-        if not f.is_file():
-            return None
-        try:
-            return json.loads(f.read_text())
-        except json.JSONDecodeError:
-            return None
+        return _marker(self.path(h) / "DONE.json")
 
     def output_digest(self, h: str) -> str | None:
         """Digest of a finished node's outputs (changes whenever it is retrained)."""
@@ -143,13 +137,7 @@ class NodeStore:
     def partial_marker(self, h: str) -> dict | None:
         """PARTIAL.json of `h`'s resumable checkpoint (None if there is none or it is
         unreadable)."""
-        f = self.partial_path(h) / "PARTIAL.json"
-        if not f.is_file():
-            return None
-        try:
-            return json.loads(f.read_text())
-        except json.JSONDecodeError:
-            return None
+        return _marker(self.partial_path(h) / "PARTIAL.json")
 
     def state(self, h: str, parents: list[str], verify: bool = True) -> NodeState:
         done = self.done_marker(h)
@@ -183,6 +171,16 @@ class NodeStore:
         for tmp in [*self.nodes.glob(f".{h}.tmp-*"), *self.nodes.glob(f".{part.name}.tmp-*"),
                     *olds]:
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _marker(f: Path) -> dict | None:
+    """A marker file's JSON (None if there is none or it is unreadable)."""
+    if not f.is_file():
+        return None
+    try:
+        return json.loads(f.read_text())
+    except json.JSONDecodeError:
+        return None
 
 
 def _alive(progress: dict) -> bool:
