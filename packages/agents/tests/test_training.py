@@ -241,3 +241,29 @@ def test_a_fused_buffer_initialises_a_multitask_agents_replay(tmp_path):
     top.run(40)
     assert len(top.buffer) == 120 and top.agent.num_updates > 0
     assert top.buffer.column("task_id")[-40:].tolist().count(1) == 20
+
+
+def test_a_stop_requested_at_a_segment_end_returns_there_without_an_evaluation():
+    from endonav.agents.buffer import ReplayBuffer
+    from endonav.agents.loop import LoopSettings, TorchVecEnv, TrainingLoop
+    from endonav.agents.sac import SAC
+    from endonav.agents.train import make_vector_env
+
+    env = TorchVecEnv(make_vector_env("Pendulum-v1", 2))
+    agent = SAC(tiny_sac(), env.obs_dim, env.action_dim, episode_length=200)
+    buf = ReplayBuffer(env.obs_dim, env.action_dim, 1000)
+    evaluated: list[int] = []
+
+    def evaluate(loop):
+        evaluated.append(loop.state.env_steps)
+        return 0.0
+
+    def segment_end(loop):
+        loop.stop_requested = loop.state.env_steps == 20  # stop at the second segment's end
+
+    s = LoopSettings(steps=40, eval_interval=30, seed_steps=40, checkpoint_interval=10)
+    loop = TrainingLoop(agent, env, buf, s, 0, evaluate=evaluate, on_segment_end=segment_end)
+    assert loop.run() == "requested"
+    assert loop.state.env_steps == 20 and evaluated == []
+    assert loop.run() == "budget"  # a later run goes on to the budget
+    assert loop.state.env_steps == 40 and evaluated == [30, 40]
