@@ -4,7 +4,7 @@
     pef status CONFIG [--root DIR] [--verify]
     pef evaluate CONFIG [--root DIR]
     pef report CONFIG [--root DIR]
-    pef finetune CONFIG --vasculature ID [--side all|left|right] [--steps N] [--minutes M]
+    pef finetune CONFIG --vasculature ID|FILE [--side all|left|right] [--steps N] [--minutes M]
     pef configs                 (list the shipped configs)
 
 CONFIG is a shipped config name (demo, train10_test0, train30_test10) or a TOML file. The
@@ -234,7 +234,8 @@ def cmd_finetune(args) -> int:
     for r in log:
         print(f"| {r['env_steps']} | {r['sr']:.1f} | " + " | ".join(
             f"{r['per_task'][t]['sr']:.1f}" for t in tasks) + " |")
-    con.print(f"outputs: {out} (sr_vs_steps.png, sr_heatmap.png, checkpoint/)")
+    con.print(f"outputs: {out} (metrics.json, sr_vs_steps.png, sr_heatmap.png, checkpoint/, "
+              "final_checkpoint/)")
     return 0
 
 
@@ -280,14 +281,18 @@ def main(argv: list[str] | None = None) -> int:
     rep.set_defaults(fn=cmd_report)
     f = sub.add_parser("finetune", help="fine-tune a copy of the generalist on one vasculature")
     common(f)
-    f.add_argument("--vasculature", required=True, help="the patient (id or file the env reads)")
+    f.add_argument("--vasculature", required=True,
+                   help="a dataset patient id, a vessel-builder .usd/.usda/.usdc file or a "
+                        "folder of 3D Slicer *.mrk.json curves")
     f.add_argument("--side", choices=["all", "left", "right"], default="all",
                    help="left: A1, A2L, A3L; right: A1, A2R, A3R")
     f.add_argument("--steps", type=int, default=None, help="step budget (default 1e5)")
     f.add_argument("--minutes", type=float, default=None, help="training wall-clock budget")
     f.add_argument("--eval-interval", type=int, default=None, help="default 1e4 steps")
     f.add_argument("--eval-episodes", type=int, default=None, help="default 50")
-    f.add_argument("--method", default=None, help="whose generalist (first pyramid method)")
+    f.add_argument("--method", default=None,
+                   help="whose generalist (default: [finetune] method, else the first pyramid "
+                        "method with the adaptive horizon, else the first pyramid method)")
     f.set_defaults(fn=cmd_finetune)
     c = sub.add_parser("configs", help="list the shipped configs")
     c.set_defaults(fn=cmd_configs)

@@ -5,15 +5,32 @@ generalist's own SR on that patient) and at intervals; the SR-versus-steps curve
 per-task heatmap are the paper's fine-tuning figures.
 
     <root>/finetune/<hash>/    hash of the source node's outputs, configurations, budget, seed
-      spec.json, eval_log.json, metadata.json, DONE.json
+      spec.json, eval_log.json, metrics.json, metadata.json, DONE.json
       checkpoint/              best-SR agent;  final_checkpoint/: the agent at the budget
       sr_vs_steps.png, sr_heatmap.png
+
+The source is the generalist of ``method``; by default the ``[finetune] method`` of the config,
+else the first pyramid method with the adaptive planning horizon (the model the paper
+fine-tunes), else the first pyramid method.
+
+The vasculature is a patient id of the dataset, or a patient file: a vessel-builder
+``.usd``/``.usda``/``.usdc`` file or a folder of 3D Slicer ``*.mrk.json`` curves (a value with
+a USD suffix or a ``/``). A file's checksum is part of the hash. On the navigation environment
+(``endonav.devicesim.env:make_env`` or ``endonav.pef.patient_cache:make_env``) fine-tuning runs
+on ``endonav.pef.patient_cache:make_finetune_env``: training episodes go to ten targets per
+branch drawn afresh over the patient's finish regions, the evaluations to the patient's test
+targets (for an unseen Train30-Test10 patient and a patient file: ten per branch, the ones the
+Train30-Test10 evaluation uses), so the model never trains on the targets it is scored on.
+Other environment factories get the vasculature value as is.
+
+``metrics.json`` holds SR, PT and PR per task (and over all tasks) before fine-tuning (the
+generalist) and at the budget (the final agent), from the same evaluation episodes.
 
 Choices (the paper is silent): the copy starts with an empty replay (its own fresh experience
 of the patient), acts with its policy from the first step (no random seed steps) and learns once
 a batch is collected; it trains to the budget (no stop at 100% SR); minutes count training
-only, not the evaluations. The vasculature value is handed to the environment factory as is
-(a dataset id, or a USD / Slicer-import path, as the navigation environment accepts)."""
+only, not the evaluations; the best-SR checkpoint is chosen on the test targets (the
+SR-versus-steps curve is on them), the final checkpoint is the one the budget gives."""
 
 from __future__ import annotations
 
@@ -32,6 +49,13 @@ from .envs import make_env
 from .experiment import Experiment, ExperimentError
 from .hashing import digest, seed_from, sha256_file
 from .node import NodeStore, write_json_atomic
+from .patient_cache import (
+    FINETUNE_FACTORY,
+    NAV_FACTORIES,
+    check_patient_file,
+    is_patient_file,
+    read_patient_file,
+)
 from .provenance import code_version, device_name
 from .runner import RunError, final_node
 from .training import LoopSettings, train_loop
@@ -62,6 +86,27 @@ def finetune_configurations(exp: Experiment, vasculature: str, side: str = "all"
     return out
 
 
+def default_method(exp: Experiment) -> str:
+    """The method whose generalist is fine-tuned by default (module docstring)."""
+    name = exp.raw.get("finetune", {}).get("method")
+    pyramids = [m for m in exp.methods if m.kind == "pyramid"]
+    if name is not None:
+        if name not in {m.name for m in pyramids}:
+            raise ExperimentError(f"{exp.path}: [finetune] method {name!r} is not a pyramid "
+                                  f"method (those: {[m.name for m in pyramids]})")
+        return name
+    if not pyramids:
+        raise ExperimentError(f"{exp.path}: fine-tuning needs a pyramid method")
+    ah = [m for m in pyramids if exp.agent_for(m)["config"].get("adaptive_horizon")]
+    return (ah or pyramids)[0].name
+
+
+def _file_digest(p: Path) -> str:
+    if p.is_file():
+        return sha256_file(p)
+    return digest({f.name: sha256_file(f) for f in sorted(p.glob("*.mrk.json"))})
+
+
 def finetune(exp: Experiment, root: str | Path, vasculature: str, side: str = "all",
              steps: int | None = None, minutes: float | None = None,
              eval_interval: int | None = None, eval_episodes: int | None = None,
@@ -75,7 +120,12 @@ def finetune(exp: Experiment, root: str | Path, vasculature: str, side: str = "a
                  ("eval_episodes", eval_episodes)):
         if v is not None:
             cfg[k] = v
-    method = method or next(m.name for m in exp.methods if m.kind == "pyramid")
+    vfile = None
+    if is_patient_file(vasculature):
+        p = check_patient_file(vasculature)
+        read_patient_file(p)  # a bad file fails here, before any training
+        vasculature, vfile = str(p), {"path": str(p), "sha256": _file_digest(p)}
+    method = method or default_method(exp)
     source = final_node(exp, method)
     bad = store.verify(source.hash)
     if bad:
@@ -83,12 +133,22 @@ def finetune(exp: Experiment, root: str | Path, vasculature: str, side: str = "a
                        "run `pef run` first")
     confs = finetune_configurations(exp, vasculature, side)
     tr = source.spec["training"]
+    factory = source.spec["env"]["factory"]
+    if factory in NAV_FACTORIES:
+        factory = FINETUNE_FACTORY
+    elif vfile is not None:
+        raise RunError(f"{vasculature}: a patient file needs the navigation environment "
+                       f"({' or '.join(NAV_FACTORIES)}); method {method} trained on {factory}")
+    env = {"factory": factory, "kwargs": source.spec["env"]["kwargs"]}
+    # a file's seed follows its content, not where it lies
+    seed_key = confs if vfile is None else [{**c, "vasculature": vfile["sha256"]} for c in confs]
     spec = {"format": "endonav-pef-finetune/1", "source": source.hash,
             "source_outputs": store.output_digest(source.hash), "configurations": confs,
             "steps": int(cfg["steps"]), "minutes": cfg["minutes"],
             "eval_interval": int(cfg["eval_interval"]), "eval_episodes": int(cfg["eval_episodes"]),
             "num_envs": tr["num_envs"], "eval_num_envs": tr["eval_num_envs"],
-            "env": source.spec["env"], "seed": seed_from(exp.seed, "finetune", confs)}
+            "env": env, "source_env": source.spec["env"], "method": method,
+            "vasculature_file": vfile, "seed": seed_from(exp.seed, "finetune", seed_key)}
     h = digest(spec)
     base = root / "finetune"
     final = base / h
@@ -152,6 +212,7 @@ def _finetune(spec, source, store, out: Path, exp: Experiment, device: str, thre
     for row in res.log:  # task names instead of ids, for the figures and the reader
         row["per_task"] = {names[int(k)]: v for k, v in row["per_task"].items()}
     write_json_atomic(out / "eval_log.json", res.log)
+    write_json_atomic(out / "metrics.json", finetune_metrics(res.log, spec))
     from .report import plot_finetune
 
     plot_finetune(res.log, out / "sr_vs_steps.png", out / "sr_heatmap.png",
@@ -166,3 +227,21 @@ def _finetune(spec, source, store, out: Path, exp: Experiment, device: str, thre
     files = {str(f.relative_to(out)): sha256_file(f) for f in sorted(out.rglob("*"))
              if f.is_file()}
     write_json_atomic(out / "DONE.json", {"files": files, "spec": digest(spec)})
+
+
+METRIC_KEYS = ("episodes", "sr", "sr_std", "pt", "pt_std", "pr", "pr_std")
+
+
+def finetune_metrics(log: list[dict], spec: dict) -> dict:
+    """SR, PT and PR per task and over all tasks before fine-tuning (the first evaluation: the
+    generalist) and at the budget (the last: the final agent), on the same episodes."""
+    def pick(row: dict) -> dict:
+        return {"all": {k: row[k] for k in METRIC_KEYS},
+                "per_task": {t: {k: v[k] for k in METRIC_KEYS} for t, v in row["per_task"].items()}}
+
+    return {"format": "endonav-pef-finetune-metrics/1", "method": spec["method"],
+            "vasculature": sorted({str(c.get("vasculature")) for c in spec["configurations"]}),
+            "episodes_per_evaluation": spec["eval_episodes"], "seed": spec["seed"],
+            "env_factory": spec["env"]["factory"],
+            "before": {"env_steps": log[0]["env_steps"], **pick(log[0])},
+            "after": {"env_steps": log[-1]["env_steps"], **pick(log[-1])}}
