@@ -4,6 +4,7 @@ generalist of a tiny pyramid; training targets apart from the test targets it is
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -162,3 +163,21 @@ def test_the_default_method_is_pef_with_the_adaptive_horizon(tiny_config):
     assert default_method(experiment_from_dict(copy.deepcopy(tiny_config), path="tiny")) == "pef"
     cfg["finetune"] = {"method": "pef"}
     assert default_method(experiment_from_dict(cfg, path="tiny")) == "pef"
+
+
+STEVE = (Path(__file__).resolve().parents[4] / "shared" / "data" / "stEVE_bench_dualdevicenav"
+         / "Centrelines_comb")
+
+
+@pytest.mark.skipif(not STEVE.is_dir(), reason=f"the stEVE centerlines are expected at {STEVE}")
+def test_a_folder_of_slicer_curves_is_a_patient_with_the_five_subtasks():
+    from endonav.pef.patient_cache import read_patient_file
+
+    pat = read_patient_file(STEVE)
+    assert list(pat.regions) == ["A1", "A2L", "A2R", "A3L", "A3R"]
+    conf = [{"vasculature": str(STEVE), "task": "A2L", "task_id": 1}]
+    env = make_finetune_env(conf, "test", 0, 1, dataset=None, eval_steps=5, variants=0)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (1, 18) and int(info["task_id"][0]) == 1
+    assert len(env.env.targets.get(str(STEVE), "A2L", "test")) == 10  # as an unseen patient
+    env.close()
