@@ -14,7 +14,7 @@ from endonav.vessel_builder.render import render_patient
 from endonav.vessel_builder.slicer import import_slicer
 from endonav.vessel_builder.synth import synth_patient
 
-STEVE = (Path(__file__).resolve().parents[2] / "shared" / "data" / "stEVE_bench_dualdevicenav"
+STEVE = (Path(__file__).resolve().parents[1] / "data" / "stEVE_bench_dualdevicenav"
          / "Centrelines_comb")
 
 VARIANTS = {  # name: (seed, neck overrides, title)

@@ -4,7 +4,7 @@
         [--devices wire|wire+catheter] [--device cpu] [--out soak.json]
 
 What it does and reports: `endonav.devicesim.soak` (the same function runs as a test,
-packages/devicesim/tests/test_soak.py). `--real` adds the stEVE patient from ../shared/data.
+packages/devicesim/tests/test_soak.py). `--real` adds the stEVE patient (data/stEVE_bench_dualdevicenav).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import warp as wp
 
 from endonav.devicesim.soak import load_trees, soak
 
-REAL_PATIENT = str(Path(__file__).resolve().parents[3] / "shared" / "data"
+REAL_PATIENT = str(Path(__file__).resolve().parents[2] / "data"
                    / "stEVE_bench_dualdevicenav" / "Centrelines_comb")
 
 

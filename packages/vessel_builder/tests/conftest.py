@@ -1,4 +1,4 @@
-"""Shared fixtures: the real stEVE benchmark patient (shipped in ../shared) and curve writers."""
+"""Shared fixtures: the real stEVE benchmark patient (data/stEVE_bench_dualdevicenav) and curves."""
 
 import json
 from pathlib import Path
@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-# The workspace keeps shared data beside the checkout; CI lays it out the same way.
-STEVE = (Path(__file__).resolve().parents[4] / "shared" / "data" / "stEVE_bench_dualdevicenav"
+# shipped in the repository (data/stEVE_bench_dualdevicenav, MIT licence)
+STEVE = (Path(__file__).resolve().parents[3] / "data" / "stEVE_bench_dualdevicenav"
          / "Centrelines_comb")
 
 
