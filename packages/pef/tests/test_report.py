@@ -61,3 +61,66 @@ def test_source_digest_names_the_code_not_the_checkout(tmp_path):
     (b / "pkg" / "m.py").rename(b / "pkg" / "n.py")
     assert source_digest([a]) != source_digest([b])
     assert "(sources " in code_version()
+
+
+def _two_task_evals():
+    def ev(label, a1, a2l):
+        eps = {"A1": [Episode(0, 0, s, 10, t, 10.0, 0.0 if s else d) for s, t, d in a1],
+               "A2L": [Episode(1, 1, s, 10, t, 10.0, 0.0 if s else d) for s, t, d in a2l]}
+        return {"label": label, "episodes": eps, "device": "cpu", "node": "n",
+                "code_version": "c", "metrics": {k: metrics(v).to_json() for k, v in eps.items()}}
+
+    return {"pef": ev("PEF", [(True, 10, 0), (True, 14, 0), (False, 60, 4.0), (True, 12, 0)],
+                      [(True, 20, 0), (False, 60, 2.0), (False, 60, 6.0), (True, 30, 0)]),
+            "sac": ev("SAC", [(False, 60, 5.0), (True, 8, 0), (False, 60, 7.0), (False, 60, 9.0)],
+                      [(False, 60, 8.0), (False, 60, 8.0), (False, 60, 5.0), (True, 40, 0)])}
+
+
+def test_the_mean_row_pools_every_episode_of_every_task():
+    import numpy as np
+
+    evals = _two_task_evals()
+    _, rows, _ = metric_table(evals, ["A1", "A2L"], "sr", "max")
+    sr = np.array([100, 100, 0, 100, 100, 0, 0, 100], float)  # PEF's 8 episodes
+    assert rows[-1][0] == "Mean"
+    assert rows[-1][1] == f"{sr.mean():.1f} ± {sr.std(ddof=1):.1f}" == "62.5 ± 51.8"
+    _, rows, _ = metric_table(evals, ["A1", "A2L"], "pr", "max")
+    pr = np.array([60.0, 80.0, 40.0])  # PR of PEF's three failures: 100 (10 - d) / 10
+    assert rows[-1][1] == f"{pr.mean():.1f} ± {pr.std(ddof=1):.1f}"
+
+
+def test_the_all_tasks_t_test_pools_the_episodes_of_every_task():
+    from scipy import stats
+
+    from endonav.pef.report import t_test_rows
+
+    evals = _two_task_evals()
+    _, rows = t_test_rows(evals, ["A1", "A2L"], [["pef", "sac"]])
+    assert [r[1] for r in rows] == ["A1", "A2L", "all tasks"]
+    a = [100, 100, 0, 100, 100, 0, 0, 100]
+    b = [0, 100, 0, 0, 0, 0, 0, 100]
+    p = stats.ttest_ind(a, b, equal_var=True).pvalue
+    assert rows[-1][2] == f"{p:.3g}"  # p = 0.149: not significant, no star
+
+
+def test_a_report_names_its_environment_episodes_and_seeds(tmp_path, tiny_config):
+    from endonav.pef.experiment import experiment_from_dict
+    from endonav.pef.report import build_report, environment_description
+
+    exp = experiment_from_dict(tiny_config, path="tiny")
+    paths = build_report(exp, tmp_path, _two_task_evals())
+    md = paths["markdown"].read_text()
+    assert "Produced by the stand-in environment" in md and "not the navigation simulator" in md
+    assert "4 evaluation episodes per task and method" in md
+    assert "1 training run (seed) per method, experiment seed 3" in md
+    assert "**One training run per method:** these p-values" in md
+    assert "0/100 outcomes" in md
+    import json
+
+    prov = json.loads(paths["provenance"].read_text())
+    assert prov["training_runs"] == {"pef": 1, "sac": 1}
+    assert prov["episodes"]["sac"] == {"A1": 4, "A2L": 4}
+    assert environment_description("endonav.devicesim.env:make_env",
+                                   {"dataset": "out/ds40", "devices": "wire+catheter"}) == (
+        "the devicesim navigation simulator (`endonav.devicesim.env:make_env`; dataset "
+        "`out/ds40`, devices `wire+catheter`)")

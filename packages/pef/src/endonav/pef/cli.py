@@ -167,12 +167,14 @@ def dry_run(exp, root, args, con) -> int:
 
 
 def _report(exp, root, con) -> int:
-    from .report import build_report, markdown_table, metric_table
+    from .report import build_report, environment_description, markdown_table, metric_table
 
     evals = load_evaluations(root, exp)
     paths = build_report(exp, root, evals)
     tasks = list(next(iter(evals.values()))["metrics"])
     header, rows, bold = metric_table(evals, tasks, "sr", "max")
+    con.print(f"produced by {environment_description(exp.env_factory, exp.env_kwargs)}; "
+              f"1 training run per method (seed {exp.seed}); Mean pools all episodes")
     con.print("Success rate (%):")
     print(markdown_table(header, rows, bold))
     for k, p in paths.items():

@@ -1,8 +1,22 @@
 """The paper's tables and figures from the evaluations of an experiment's methods.
 
-Tables (Markdown and LaTeX): one per metric, rows = tasks (then their mean, as the paper's
-"mean SR"), columns = methods, cells "mean ± std", the best per row in bold (SR and PR: highest,
-PT: lowest); then two-sided Student t-tests between the compared methods, per task and metric.
+Tables (Markdown and LaTeX): one per metric, rows = tasks, then "Mean" (the paper's "mean
+SR"), columns = methods, cells "mean ± std", the best per row in bold (SR and PR: highest, PT:
+lowest); then two-sided Student t-tests between the compared methods, per task and metric, and
+"all tasks".
+
+The Mean row and the "all tasks" t-test pool every evaluation episode of every task (the
+paper's mean over tasks): SR over all episodes' 0/100 success indicators, PT over the
+successful episodes of all tasks, PR over the failed ones; mean ± std are those of the pooled
+values. With the protocol's equal number of episodes per task the pooled SR is the mean of the
+task SRs; PT and PR weight each task by its successes (failures). Where a method has no
+episodes recorded, the Mean row is the mean of its task means, without a spread.
+
+Every report states which environment produced it (the stand-in or the devicesim simulator,
+with the dataset and devices), the number of evaluation episodes per task and method, and the
+number of training runs (seeds) per method. With one training run per method, the t-tests
+compare the evaluation episodes of one trained agent each (SR: 0/100 outcomes): the report
+says so beside the p-values, since they do not cover the spread between training runs.
 Figures (PNG, matplotlib Agg): SR per task per method, and each method's evaluation SR against
 environment steps for every node of its pyramid. Every report records the config, the code
 version (git describe) and the device."""
@@ -17,12 +31,49 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluation import compare, success_indicators
+from .evaluation import (
+    _mean_std,
+    compare,
+    path_ratios,
+    procedure_times,
+    success_indicators,
+)
 from .experiment import Experiment
 from .node import NodeStore
 from .provenance import code_version
 
 METRICS = (("sr", "SR (%)", "max"), ("pt", "PT (s)", "min"), ("pr", "PR (%)", "max"))
+STAND_IN_FACTORY = "endonav.pef.stand_in:make_env"
+SIMULATOR_FACTORIES = ("endonav.devicesim.env:make_env", "endonav.pef.patient_cache:make_env",
+                       "endonav.pef.patient_cache:make_finetune_env")
+POOLED = {"sr": success_indicators, "pt": procedure_times, "pr": path_ratios}
+
+
+def environment_description(factory: str, kwargs: dict) -> str:
+    """Which environment produced the numbers, in words."""
+    if factory == STAND_IN_FACTORY:
+        return (f"the stand-in environment (`{factory}`: a point-mass toy, not the navigation "
+                "simulator)")
+    if factory in SIMULATOR_FACTORIES:
+        parts = [f"devices `{kwargs.get('devices', 'wire')}`"]
+        if kwargs.get("dataset"):
+            parts.insert(0, f"dataset `{kwargs['dataset']}`")
+        return f"the devicesim navigation simulator (`{factory}`; {', '.join(parts)})"
+    return f"the environment of `{factory}`"
+
+
+def episode_counts(evals: dict[str, dict], tasks: Sequence[str]) -> dict[str, dict[str, int]]:
+    """Evaluation episodes per method and task."""
+    return {m: {t: int(e["metrics"].get(t, {}).get("episodes", len(e.get("episodes", {}).get(
+        t, [])))) for t in tasks} for m, e in evals.items()}
+
+
+def pooled_episodes(e: dict, tasks: Sequence[str]) -> list | None:
+    """All evaluation episodes of all tasks of one method (None if none are recorded)."""
+    eps = e.get("episodes")
+    if not eps:
+        return None
+    return [x for t in tasks for x in eps.get(t, [])]
 
 
 def _fmt(mean: float | None, std: float | None, digits: int = 1) -> str:
@@ -62,12 +113,18 @@ def metric_table(evals: dict[str, dict], tasks: Sequence[str], metric: str, bett
                 rows.append([f"{t} ({name.replace('_', ' ')})",
                              *[_fmt(v, None) for v in means]])
                 bold.append(best_columns(means, better))
-    means = []
+    means, cells = [], []
     for m in methods:
-        vals = [evals[m]["metrics"].get(t, {}).get(metric) for t in tasks]
-        vals = [v for v in vals if v is not None]
-        means.append(float(np.mean(vals)) if vals else None)
-    rows.append(["Mean", *[_fmt(v, None) for v in means]])
+        pooled = pooled_episodes(evals[m], tasks)
+        if pooled is not None:  # module docstring: all episodes of all tasks pooled
+            mean, std = _mean_std(POOLED[metric](pooled))
+        else:
+            vals = [evals[m]["metrics"].get(t, {}).get(metric) for t in tasks]
+            vals = [v for v in vals if v is not None]
+            mean, std = (float(np.mean(vals)) if vals else None), None
+        means.append(mean)
+        cells.append(_fmt(mean, std))
+    rows.append(["Mean", *cells])
     bold.append(best_columns(means, better))
     return header, rows, bold
 
@@ -111,12 +168,24 @@ def t_test_rows(evals: dict[str, dict], tasks: Sequence[str], pairs: Sequence[Se
             ea, eb = evals[a]["episodes"].get(t, []), evals[b]["episodes"].get(t, [])
             c = compare(ea, eb)
             rows.append([f"{a} vs {b}", t, *[_p(c[k]) for k in ("sr", "pt", "pr")]])
+        if len(tasks) > 1:  # module docstring: every episode of every task pooled
+            c = compare(pooled_episodes(evals[a], tasks) or [],
+                        pooled_episodes(evals[b], tasks) or [])
+            rows.append([f"{a} vs {b}", "all tasks", *[_p(c[k]) for k in ("sr", "pt", "pr")]])
     return header, rows
 
 
 def _p(res: dict) -> str:
     p = res["p"]
     return "–" if math.isnan(p) else f"{p:.3g}{'*' if res['significant'] else ''}"
+
+
+POOLED_NOTE = ("Independent samples, equal variances; per task on that task's episodes, "
+               "\"all tasks\" on every episode of every task pooled.")
+ONE_RUN_CAVEAT = (POOLED_NOTE + " **One training run per method:** these p-values compare "
+                  "the evaluation episodes of one trained agent each (SR: 0/100 outcomes per "
+                  "episode); they say how sure the difference between these two agents is, not "
+                  "between the methods over training seeds.")
 
 
 def build_report(exp: Experiment, root: str | Path, evals: dict[str, dict]) -> dict[str, Path]:
@@ -134,11 +203,25 @@ def build_report(exp: Experiment, root: str | Path, evals: dict[str, dict]) -> d
             "created": time.strftime("%Y-%m-%d %H:%M:%S"),
             "methods": {m: {"node": e["node"], "code_version": e["code_version"]}
                         for m, e in evals.items()}}
+    env = environment_description(exp.env_factory, exp.env_kwargs)
+    counts = episode_counts(evals, tasks)
+    n = sorted({c for per in counts.values() for c in per.values()})
+    episodes = (f"{n[0]} evaluation episodes per task and method" if len(n) == 1 else
+                "evaluation episodes per task and method: " + "; ".join(
+                    f"{m} " + ", ".join(f"{t} {c}" for t, c in per.items())
+                    for m, per in counts.items()))
+    runs = {m: 1 for m in evals}  # one training run (node set) per method and experiment seed
+    seeds = f"1 training run (seed) per method, experiment seed {exp.seed}"
+    prov.update(environment={"factory": exp.env_factory, "kwargs": exp.env_kwargs,
+                             "description": env},
+                episodes=counts, training_runs=runs, experiment_seed=exp.seed)
     md = [f"# {exp.name}: results", "",
-          f"Config `{exp.path}`, code `{prov['code_version']}`, evaluated on "
-          f"{', '.join(devices)}; {exp.evaluation['episodes']} episodes per task "
-          f"(split `{exp.evaluation['split']}`). Best per row in bold.", ""]
-    tex = [f"% {exp.name}: code {prov['code_version']}, device {', '.join(devices)}"]
+          f"Produced by {env}. Config `{exp.path}`, code `{prov['code_version']}`, evaluated on "
+          f"{', '.join(devices)}; {episodes} (split `{exp.evaluation['split']}`); {seeds}. "
+          "Cells: mean ± std over episodes; Mean: all episodes of all tasks pooled (SR over "
+          "all, PT over the successful, PR over the failed). Best per row in bold.", ""]
+    tex = [f"% {exp.name}: code {prov['code_version']}, device {', '.join(devices)}",
+           f"% produced by {env}; {episodes}; {seeds}"]
     for metric, title, better in METRICS:
         header, rows, bold = metric_table(evals, tasks, metric, better)
         md += [f"## {title}", "", markdown_table(header, rows, bold), ""]
@@ -146,8 +229,10 @@ def build_report(exp: Experiment, root: str | Path, evals: dict[str, dict]) -> d
     header, rows = t_test_rows(evals, tasks, pairs)
     if rows:
         md += ["## Two-sided Student t-tests (p; * p < 0.05)", "",
+               ONE_RUN_CAVEAT if max(runs.values()) == 1 else POOLED_NOTE, "",
                markdown_table(header, rows, [set()] * len(rows)), ""]
-        tex += [latex_table(header, rows, [set()] * len(rows), f"{exp.name}: t-tests"), ""]
+        tex += [f"% {ONE_RUN_CAVEAT if max(runs.values()) == 1 else POOLED_NOTE}",
+                latex_table(header, rows, [set()] * len(rows), f"{exp.name}: t-tests"), ""]
     figures = {"sr_per_task": out / "figures" / "sr_per_task.png",
                "training_curves": out / "figures" / "training_curves.png"}
     plot_sr_per_task(evals, tasks, figures["sr_per_task"])
