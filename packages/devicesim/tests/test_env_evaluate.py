@@ -33,7 +33,12 @@ def test_scripted_policy_reaches_a_straight_target_and_the_table_counts_it():
     # 15-25 mm at 0.8 x 40 mm/s (4.3 mm a step), less one 6 mm diameter: 2 to 5 steps of 1/7.5 s
     assert 0.25 < row["procedure_time_s"]["mean"] < 0.7
     assert row["path_ratio"]["n"] == 0
-    assert "A1" in format_table(res)
+    # safe SR beside SR: never above it, and equal to the episodes' own success_safe
+    safe = [r["success_safe"] for r in res["episodes"]]
+    assert row["safe_success_rate"]["mean"] == 100.0 * np.mean(safe)
+    assert row["safe_success_rate"]["mean"] <= row["success_rate"]["mean"]
+    assert all(r["tip_force_peak_N"] <= r["wall_force_peak_N"] for r in res["episodes"])
+    assert "A1" in format_table(res) and "safe SR" in format_table(res)
 
 
 def test_random_policy_rarely_succeeds_and_path_ratio_is_over_failures():

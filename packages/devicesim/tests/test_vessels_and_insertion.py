@@ -748,7 +748,8 @@ def test_length_passes_restore_a_segment_the_wall_projection_stretched():
         pos = wp.array(x, dtype=wp.vec3)
         args = [model.layout, model.dev, state.fault, state.material_coords,
                 wp.zeros(nv, dtype=wp.int32), wp.zeros(nv, dtype=wp.vec4),
-                wp.array(normal, dtype=wp.vec3), pos, 1, wp.zeros(nv, dtype=wp.int32)]
+                wp.array(normal, dtype=wp.vec3), pos, 1, wp.zeros(nv, dtype=wp.int32),
+                wp.zeros(nv, dtype=wp.vec3)]
         ys = [x[1, 1]]
         for _ in range(3):  # SolverConfig.length_passes = 3, one sweep pair at a time
             wp.launch(ck.restore_lengths, 1, inputs=args)
@@ -789,7 +790,7 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
         wp.launch(ck.contain_midpoints, 3, inputs=[
             model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
             normal, state.material_coords, 3, spacing, wp.zeros(3, dtype=wp.vec4),
-            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float)])
+            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float), wp.zeros(3, dtype=wp.vec3)])
     out = pos.numpy()
     s = (1 - t0) ** 2 + t0 ** 2
     t1 = m / (m + 1)
@@ -811,7 +812,7 @@ def test_a_chord_point_beyond_its_plane_moves_the_segment_ends_by_hand_computed_
         wp.launch(ck.contain_midpoints, 3, inputs=[
             model.layout, model.dev, state.fault, parity, wp.array(planes, dtype=wp.vec4), pos,
             normal, state.material_coords, 3, spacing, wp.array(vplanes, dtype=wp.vec4),
-            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float)])
+            0, wp.zeros(3, dtype=wp.vec4), wp.zeros(3, dtype=float), wp.zeros(3, dtype=wp.vec3)])
     out = pos.numpy()
     assert out[0, 0] == pytest.approx(x0[0, 0] - 0.1, abs=1e-5)
     assert out[1, 1] == pytest.approx(-0.05, abs=1e-5)
@@ -886,7 +887,8 @@ def test_a_segment_across_the_inner_corner_of_a_bend_gets_its_crease_point_insid
         for parity in (0, 1):
             wp.launch(ck.contain_midpoints, 3, inputs=[
                 model.layout, model.dev, state.fault, parity, none[0], pos, normal,
-                state.material_coords, 1, 2.0, none[1], crease, planes[2], crease_t])
+                state.material_coords, 1, 2.0, none[1], crease, planes[2], crease_t,
+                wp.zeros(3, dtype=wp.vec3)])
         out = pos.numpy()
         if crease == 0:
             assert np.array_equal(out, x0)

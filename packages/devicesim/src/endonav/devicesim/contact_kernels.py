@@ -14,7 +14,16 @@ from __future__ import annotations
 
 import warp as wp
 
-from endonav.devicesim.rod_kernels import Devices, Layout, device_of, vertex_mass, vertex_owner
+from endonav.devicesim.rod_kernels import (
+    Devices,
+    Layout,
+    Params,
+    carried_mass_factor,
+    device_of,
+    pair_lengths,
+    vertex_mass,
+    vertex_owner,
+)
 
 # no adjoint code, as in rod_kernels (why: there)
 wp.set_module_options({"enable_backward": False})
@@ -553,10 +562,11 @@ def contain_vertices(
     x_prev: wp.array(dtype=wp.vec3),
     x: wp.array(dtype=wp.vec3),
     contact_normal: wp.array(dtype=wp.vec3),
+    wall_push: wp.array(dtype=wp.vec3),
 ):
     """Keep every vertex on the inner side of its contact plane, with Coulomb friction.
     Records the normal of touching vertices (zero elsewhere) for the next rod solve, which
-    then holds them along it."""
+    then holds them along it; adds the move to ``wall_push`` (wall_loads)."""
     tid = wp.tid()
     e = tid / layout.vertices_per_env
     if fault[e] != 0:
@@ -586,6 +596,7 @@ def contain_vertices(
             p = p - tang
         else:
             p = p - (limit / tl) * tang
+    wall_push[tid] = wall_push[tid] + (p - x[tid])
     x[tid] = p
 
 
@@ -605,6 +616,7 @@ def contain_midpoints(
     crease: int,
     crease_plane: wp.array(dtype=wp.vec4),
     crease_t: wp.array(dtype=float),
+    wall_push: wp.array(dtype=wp.vec3),
 ):
     """Keep the chord points of every segment inside too (its midpoint, more on a long
     segment: find_contacts), so no segment cuts a bend or a carina. A point at t along the
@@ -629,19 +641,22 @@ def contain_midpoints(
     pinned = i == n - 2
     for j in range(m):
         chord_point_inside(tid, float(j + 1) / float(m + 1),
-                           segment_plane[tid * chord_points + j], pinned, x, contact_normal)
+                           segment_plane[tid * chord_points + j], pinned, x, contact_normal,
+                           wall_push)
     if crease != 0:
-        chord_point_inside(tid, crease_t[tid], crease_plane[tid], pinned, x, contact_normal)
+        chord_point_inside(tid, crease_t[tid], crease_plane[tid], pinned, x, contact_normal,
+                           wall_push)
     if parity == 1:
-        behind_plane(tid, vertex_plane, x, contact_normal)
-        behind_plane(tid + 1, vertex_plane, x, contact_normal)
+        behind_plane(tid, vertex_plane, x, contact_normal, wall_push)
+        behind_plane(tid + 1, vertex_plane, x, contact_normal, wall_push)
     elif i == 0:
-        behind_plane(tid, vertex_plane, x, contact_normal)
+        behind_plane(tid, vertex_plane, x, contact_normal, wall_push)
 
 
 @wp.func
 def chord_point_inside(tid: int, t: float, pl: wp.vec4, pinned: bool,
-                       x: wp.array(dtype=wp.vec3), contact_normal: wp.array(dtype=wp.vec3)):
+                       x: wp.array(dtype=wp.vec3), contact_normal: wp.array(dtype=wp.vec3),
+                       wall_push: wp.array(dtype=wp.vec3)):
     """The point at t along segment (tid, tid + 1) back behind its plane ``pl`` (if it has
     one) by moving the segment's ends along the normal (contain_midpoints); ``pinned``: the
     proximal end stays."""
@@ -656,15 +671,18 @@ def chord_point_inside(tid: int, t: float, pl: wp.vec4, pinned: bool,
         if depth > 0.0:
             if pinned:
                 x[tid] = a - (depth / (1.0 - t)) * nrm  # b is pinned
+                wall_push[tid] = wall_push[tid] - (depth / (1.0 - t)) * nrm
             else:
                 s = (1.0 - t) * (1.0 - t) + t * t
                 x[tid] = a - (depth * (1.0 - t) / s) * nrm
                 x[tid + 1] = b - (depth * t / s) * nrm
+                wall_push[tid] = wall_push[tid] - (depth * (1.0 - t) / s) * nrm
+                wall_push[tid + 1] = wall_push[tid + 1] - (depth * t / s) * nrm
 
 
 @wp.func
 def behind_plane(v: int, vertex_plane: wp.array(dtype=wp.vec4), x: wp.array(dtype=wp.vec3),
-                 contact_normal: wp.array(dtype=wp.vec3)):
+                 contact_normal: wp.array(dtype=wp.vec3), wall_push: wp.array(dtype=wp.vec3)):
     """Vertex v back on the inner side of its own contact plane (if it has one), its normal
     recorded when it touches."""
     pl = vertex_plane[v]
@@ -675,6 +693,7 @@ def behind_plane(v: int, vertex_plane: wp.array(dtype=wp.vec4), x: wp.array(dtyp
             contact_normal[v] = nrm
         if depth > 0.0:
             x[v] = x[v] - depth * nrm
+            wall_push[v] = wall_push[v] - depth * nrm
 
 
 @wp.func
@@ -747,7 +766,7 @@ LENGTH_BAND = wp.constant(0.05)  # restore_lengths leaves strains within +-5% to
 @wp.func
 def _length_move(v: int, vertex_plane: wp.array(dtype=wp.vec4),
                  contact_normal: wp.array(dtype=wp.vec3), x: wp.array(dtype=wp.vec3),
-                 corr: wp.vec3):
+                 corr: wp.vec3, wall_push: wp.array(dtype=wp.vec3)):
     """Move vertex v by ``corr``, but not into the wall it touches and not out of its plane."""
     nrm = contact_normal[v]
     c = corr
@@ -760,6 +779,7 @@ def _length_move(v: int, vertex_plane: wp.array(dtype=wp.vec4),
         depth = wp.dot(pn, q) - pl[3]
         if depth > 0.0:
             q = q - depth * pn
+    wall_push[v] = wall_push[v] + (q - x[v] - corr)  # what the wall took from the move
     x[v] = q
 
 
@@ -783,6 +803,7 @@ def restore_lengths(
     x: wp.array(dtype=wp.vec3),
     passes: int,
     moved: wp.array(dtype=wp.int32),
+    wall_push: wp.array(dtype=wp.vec3),
 ):
     """Segment-length limits after the wall projection (one thread per rod, ``passes``
     symmetric Gauss-Seidel sweeps, tip to hub and back; PBD, mass-weighted). The projection
@@ -823,7 +844,95 @@ def restore_lengths(
                         moved[vb + j + 1] = 1
                         changed = 1
                         g = (excess / (length * (w_a + w_b))) * delta
-                        _length_move(vb + j, vertex_plane, contact_normal, x, -w_a * g)
-                        _length_move(vb + j + 1, vertex_plane, contact_normal, x, w_b * g)
+                        _length_move(vb + j, vertex_plane, contact_normal, x, -w_a * g,
+                                     wall_push)
+                        _length_move(vb + j + 1, vertex_plane, contact_normal, x, w_b * g,
+                                     wall_push)
         if changed == 0:
             break  # every segment within the band: nothing for the other passes to do
+
+
+@wp.kernel
+def clear_wall_push(wall_push: wp.array(dtype=wp.vec3)):
+    """Zero the wall's displacements at the start of a control step."""
+    wall_push[wp.tid()] = wp.vec3(0.0)
+
+
+@wp.kernel
+def wall_loads(
+    layout: Layout,
+    dev: Devices,
+    params: Params,
+    walls: Walls,
+    fault: wp.array(dtype=wp.int32),
+    inserted: wp.array(dtype=float),
+    u: wp.array(dtype=float),
+    x: wp.array(dtype=wp.vec3),
+    slaved: wp.array(dtype=wp.int32),
+    vertex_plane: wp.array(dtype=wp.vec4),
+    wall_push: wp.array(dtype=wp.vec3),
+    impulse_scale: float,
+    window: float,
+    peak: wp.array(dtype=float),
+    total: wp.array(dtype=float),
+    tip: wp.array(dtype=float),
+    penetration: wp.array(dtype=float),
+):
+    """The wall's load on every rod over the last control step, one thread per rod (units:
+    g mm / s^2 = 1e-6 N, mm). Every wall correction of a vertex in the step -- the
+    projections' moves (with friction), the share of the rod solve's moves that the wall hold
+    took away, what restore_lengths was not allowed to move into the wall -- is summed in
+    ``wall_push``; a position correction dx in a substep of length h is an impulse m dx / h,
+    so the step's mean wall force on the vertex is m sum(dx) / (substeps h^2)
+    (``impulse_scale`` = 1 / (substeps h^2), m with the carried wire where the catheter
+    carries it). The rod is cut into pieces of at least ``window`` mm from the distal tip and
+    the force on a piece is the magnitude of the sum over its vertices (single vertices are
+    not resolved: neighbours' corrections alternate as the hold and the chord-point
+    projections share a contact between them). Vertices carried on the catheter's axis
+    (``slaved``) count nothing: their loads are the catheter's. Per rod: the largest piece
+    force (``peak``), their sum (``total``), the distal piece's (``tip``), and the deepest a
+    vertex with a contact plane lies beyond the wall at the step's end, device radius
+    included (``penetration``, >= 0). An environment without walls or with a fault reports
+    zeros."""
+    rod = wp.tid()
+    e = rod / layout.n_devices
+    d = rod - e * layout.n_devices
+    peak[rod] = 0.0
+    total[rod] = 0.0
+    tip[rod] = 0.0
+    penetration[rod] = 0.0
+    g = walls.env_vasculature[e]
+    if g < 0 or fault[e] != 0:
+        return
+    n = dev.n_vertices[d]
+    vb = e * layout.vertices_per_env + dev.vertex_offset[d]
+    radius = dev.radius[d]
+    l_in, l_out = pair_lengths(layout, params, inserted, e)
+    u_start = u[vb]
+    acc = wp.vec3(0.0)
+    first = int(1)
+    f_peak = float(0.0)
+    f_sum = float(0.0)
+    depth = float(0.0)
+    for i in range(n - 1):
+        v = vb + i
+        if slaved[v] == 0:
+            m = vertex_mass(dev, d, u, vb, i, n) * carried_mass_factor(dev, params, d, u[v],
+                                                                       l_in, l_out)
+            acc += (m * impulse_scale) * wall_push[v]
+            if has_plane(vertex_plane[v]):
+                hit, k = wall_hit(walls, g, x[v])
+                if k >= 0:
+                    depth = wp.max(depth, hit[3] + radius)
+        if u[v + 1] - u_start >= window or i == n - 2:
+            f = wp.length(acc)
+            f_peak = wp.max(f_peak, f)
+            f_sum += f
+            if first != 0:
+                tip[rod] = f
+            first = 0
+            u_start = u[v + 1]
+            acc = wp.vec3(0.0)
+    peak[rod] = f_peak
+    total[rod] = f_sum
+    penetration[rod] = depth

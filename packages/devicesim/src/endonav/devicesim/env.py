@@ -122,6 +122,21 @@ class NavConfig:
     friction: float = 0.1
     solver: SolverConfig = field(default_factory=SolverConfig)
     use_graph: bool = True  # replay the physics step as a CUDA graph (GPU only)
+    # safety metrics (README, Safety metrics): the distal length of the guidewire whose wall
+    # force is its tip force, and the length of the pieces the wall force is resolved on (mm)
+    tip_length_mm: float = 3.0
+    # "safe success": success with no tip force above this and no fault (N; README: 0.4 N,
+    # the top of the 10-40 gf contact-force range used clinically with force-sensing
+    # catheters)
+    tip_force_limit_N: float = 0.4
+    # time_above_force_s counts the steps in which any piece of any device is pressed harder
+    wall_force_threshold_N: float = 0.4
+
+    def __post_init__(self) -> None:
+        for key in ("tip_length_mm", "tip_force_limit_N", "wall_force_threshold_N"):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, float)) and math.isfinite(float(v)) and v > 0):
+                raise ValueError(f"NavConfig: {key} = {v!r} must be a positive number")
 
     def device_specs(self) -> tuple[DeviceSpec, ...]:
         if self.devices == "wire":
@@ -644,6 +659,16 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._patient = zeros(e, dtype=torch.int64)
         self._target_index = zeros(e, dtype=torch.int64)
         self._has_entry = zeros(e, dtype=torch.bool)
+        # per-episode safety metrics (internal units: g mm / s^2 = 1e-6 N, mm)
+        nd = len(self.specs)
+        self._ep_wall_peak = zeros(e, nd)
+        self._ep_wall_sum = zeros(e)  # sum over the steps of the step's largest piece force
+        self._ep_load_sum = zeros(e)  # sum over the steps of the step's total wall load
+        self._ep_tip_peak = zeros(e)
+        self._ep_above = zeros(e, dtype=torch.int64)
+        self._ep_pen = zeros(e)
+        self._ep_faults = zeros(e, dtype=torch.int64)
+        self._loads_views = None  # (WallLoads, its torch views [E, devices])
         wpa = wp.from_torch
         self._wp_tip = wpa(self._tip, dtype=wp.vec3)
         self._wp = [wpa(t) for t in (self._env_vasc, self._target_branch, self._target_s)]
@@ -716,7 +741,52 @@ class NavVecEnv(gym.vector.VectorEnv):
             "patient": self._patient.clone(),
             "target_index": self._target_index.clone(),
             "success_lower_branch": lower,
+            **self._safety_info(),
         }
+
+    def _safety_info(self) -> dict:
+        """The episode's safety metrics (README, Safety metrics), tensors [E]."""
+        micro = 1.0e-6  # g mm / s^2 -> N
+        cfg = self.config
+        tip = self._ep_tip_peak * micro
+        fault_count = self._ep_faults.clone()
+        steps = self._steps.clamp_min(1).to(torch.float32)
+        out = {
+            "wall_force_peak_N": self._ep_wall_peak.amax(dim=1) * micro,
+            "wall_force_mean_N": self._ep_wall_sum / steps * micro,
+            "wall_load_mean_N": self._ep_load_sum / steps * micro,
+            "tip_force_peak_N": tip,
+            "time_above_force_s": self._ep_above.to(torch.float32) * CONTROL_DT,
+            "penetration_max_mm": self._ep_pen.clone(),
+            "fault_count": fault_count,
+            "success_safe": self._success & (tip <= cfg.tip_force_limit_N)
+            & (fault_count == 0),
+        }
+        for d, role in enumerate(("guidewire", "catheter")[:len(self.specs)]):
+            out[f"wall_force_peak_{role}_N"] = self._ep_wall_peak[:, d] * micro
+        return out
+
+    def _accumulate_safety(self) -> None:
+        """Fold the step's wall loads into the episode's metrics, on the device."""
+        e, nd = self.num_envs, len(self.specs)
+        loads = self.solver.wall_loads(self.state, self.control, CONTROL_DT,
+                                       self.config.tip_length_mm, stream=self._stream)
+        if self._loads_views is None or self._loads_views[0] is not loads:
+            # the solver reuses its arrays: torch views made once (no per-step conversion)
+            self._loads_views = (loads, *(wp.to_torch(a).view(e, nd) for a in (
+                loads.peak, loads.total, loads.tip, loads.penetration)))
+        _, peak, total, tip, pen = self._loads_views
+        total = total.sum(dim=1)
+        tip = tip[:, 0]  # the guidewire's distal piece
+        pen = pen.amax(dim=1)
+        torch.maximum(self._ep_wall_peak, peak, out=self._ep_wall_peak)
+        self._ep_wall_sum += peak.amax(dim=1)
+        self._ep_load_sum += total
+        torch.maximum(self._ep_tip_peak, tip, out=self._ep_tip_peak)
+        self._ep_above += (peak.amax(dim=1) > self.config.wall_force_threshold_N * 1.0e6).to(
+            torch.int64)
+        torch.maximum(self._ep_pen, pen, out=self._ep_pen)
+        self._ep_faults += (self._fault != 0).to(torch.int64)
 
     # -------------------------------------------------------------------- episodes
     @property
@@ -829,6 +899,9 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._where(self.plan_index, mask, plan_idx)
         self._where(self._steps, mask, 0)
         self._where(self._success, mask, False)
+        for acc in (self._ep_wall_peak, self._ep_wall_sum, self._ep_load_sum, self._ep_tip_peak,
+                    self._ep_above, self._ep_pen, self._ep_faults):
+            self._where(acc, mask, 0)
         self._where(self._entered, mask, False)
         self._where(self._a_prev, mask, 0.0)
         self._started |= mask
@@ -911,6 +984,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         else:
             self.solver.step(self.state, self.state, self.control, CONTROL_DT)
         with self._torch_stream():
+            self._accumulate_safety()
             fault = self._fault.to(torch.bool)
             p_new = self._measure()
             pl = torch.where(fault, self._d_prev, self._pathlength)

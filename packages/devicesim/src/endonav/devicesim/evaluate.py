@@ -6,7 +6,10 @@
 Metrics (paper, "Evaluation"): SR = % of episodes reaching the target; PT = seconds to the
 target, over successful episodes; PR = 100 (d_0 - d_T) / d_0 over *failed* episodes (d along
 the centerlines). Mean and standard deviation (ddof 1; NaN with fewer than two values) per
-subtask; A2L's *lower branch* SR (any entry into the LCCA) is a further row. Episodes come from
+subtask; A2L's *lower branch* SR (any entry into the LCCA) is a further row. Beside SR: the
+*safe* SR (success with the guidewire's tip force never above ``NavConfig.tip_force_limit_N``
+and no fault) and, over all episodes, the peak wall and tip forces (N) and the worst
+penetration (mm) (devicesim README, Safety metrics). Episodes come from
 a fixed plan (``EpisodeSampler.schedule``): N per subtask, cycling over the split's patients and
 their targets, so every policy meets the same episodes; a sub-environment that finishes a
 planned episode takes the next one, and episodes past the plan are not counted.
@@ -67,6 +70,12 @@ def evaluate(policy: Callable, env: NavVecEnv, episodes: int, seed: int = 0,
                           "procedure_time_s": float(fin["procedure_time_s"][e]),
                           "path_ratio": float(fin["path_ratio"][e]),
                           "fault": bool(fin["fault"][e]),
+                          "success_safe": bool(fin["success_safe"][e]),
+                          "wall_force_peak_N": float(fin["wall_force_peak_N"][e]),
+                          "wall_force_mean_N": float(fin["wall_force_mean_N"][e]),
+                          "tip_force_peak_N": float(fin["tip_force_peak_N"][e]),
+                          "time_above_force_s": float(fin["time_above_force_s"][e]),
+                          "penetration_max_mm": float(fin["penetration_max_mm"][e]),
                           "initial_distance": float(fin["initial_distance"][e]),
                           "distance": float(fin["distance"][e])}
     table = {}
@@ -79,6 +88,11 @@ def evaluate(policy: Callable, env: NavVecEnv, episodes: int, seed: int = 0,
         bad = [r for r in rs if not r["success"]]
         table[task] = {
             "success_rate": _stats([100.0 * r["success"] for r in rs]),
+            "safe_success_rate": _stats([100.0 * r["success_safe"] for r in rs]),
+            "wall_force_peak_N": _stats([r["wall_force_peak_N"] for r in rs]),
+            "tip_force_peak_N": _stats([r["tip_force_peak_N"] for r in rs]),
+            "time_above_force_s": _stats([r["time_above_force_s"] for r in rs]),
+            "penetration_max_mm": _stats([r["penetration_max_mm"] for r in rs]),
             "procedure_time_s": _stats([r["procedure_time_s"] for r in ok]),
             "path_ratio": _stats([r["path_ratio"] for r in bad]),
             "faults": int(sum(r["fault"] for r in rs)),
@@ -97,10 +111,19 @@ def format_table(result: dict) -> str:
             return "-"
         return f"{st['mean']:.1f} +- {st['std']:.1f}" if st["n"] > 1 else f"{st['mean']:.1f}"
 
-    lines = [f"{'task':<18}{'SR %':>16}{'PT s':>16}{'PR %':>16}{'faults':>8}{'n':>5}"]
+    def fcell(st):  # forces: three decimals (N)
+        if st is None or st["n"] == 0:
+            return "-"
+        return f"{st['mean']:.3f}"
+
+    lines = [f"{'task':<18}{'SR %':>16}{'safe SR %':>16}{'PT s':>16}{'PR %':>16}"
+             f"{'wall N':>9}{'tip N':>9}{'faults':>8}{'n':>5}"]
     for task, row in result["tasks"].items():
         lines.append(f"{task:<18}{cell(row['success_rate']):>16}"
+                     f"{cell(row.get('safe_success_rate')):>16}"
                      f"{cell(row.get('procedure_time_s')):>16}{cell(row.get('path_ratio')):>16}"
+                     f"{fcell(row.get('wall_force_peak_N')):>9}"
+                     f"{fcell(row.get('tip_force_peak_N')):>9}"
                      f"{row.get('faults', ''):>8}{row['episodes']:>5}")
     return "\n".join(lines)
 
@@ -161,8 +184,11 @@ def main(argv=None) -> int:
                    "targets": json.loads(env.targets.to_json())})
     print(format_table(result))
     if args.json:
-        out = {task: {k: row[k] for k in ("success_rate", "procedure_time_s", "path_ratio")
-                      if k in row} for task, row in result["tasks"].items()}
+        keys = ("success_rate", "safe_success_rate", "procedure_time_s", "path_ratio",
+                "wall_force_peak_N", "tip_force_peak_N", "time_above_force_s",
+                "penetration_max_mm")
+        out = {task: {k: row[k] for k in keys if k in row}
+               for task, row in result["tasks"].items()}
         result["table"] = out
         with open(args.json, "w") as f:
             json.dump({**out, "_run": result}, f, indent=1)

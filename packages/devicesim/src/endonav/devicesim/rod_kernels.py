@@ -552,6 +552,9 @@ class RodArrays:
     slaved: wp.array(dtype=wp.int32)
     tip_shape: wp.array(dtype=float)
     laid_rest: wp.array(dtype=wp.quat)
+    # per vertex: the wall's displacements of it over the control step (the hold's share of
+    # the solve's moves here; the projections' in contact_kernels), for wall_loads
+    wall_push: wp.array(dtype=wp.vec3)
 
 
 @wp.func
@@ -854,7 +857,7 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
               vb: int, sb: int, j: int, n: int, l_in: float, l_out: float,
               inv_l: wp.float64, js: wp.mat33d, ba: wp.mat33d, dl: wp.spatial_vectord,
               inv_l_prev: wp.float64, dls_prev: wp.vec3d, dlb_prev: wp.vec3d,
-              bb_prev: wp.mat33d):
+              bb_prev: wp.mat33d, wall_push: wp.array(dtype=wp.vec3)):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, from row
     j's Jacobians and solution and row j - 1's (zeros for j = 0), with the wall's hold (the
     normal frozen as in the solve). There is no release here: contain_vertices sets every
@@ -866,6 +869,13 @@ def apply_row(dev: Devices, d: int, params: Params, u: wp.array(dtype=float),
     dx = vertex_move(dev, d, params, u, contact_normal, slaved, vb, j, n, l_in, l_out, inv_l,
                      dls, inv_l_prev, dls_prev)
     x[vb + j] = x[vb + j] + wp.vec3(dx)
+    beta = wall_hold(params, d)
+    if beta > 0.0 and beta < 1.0 and slaved[vb + j] == 0:
+        nrm = contact_normal[vb + j]
+        if wp.length_sq(nrm) > 0.5:
+            # the hold removed beta (n . dx_free) n, dx = dx_free - that: the wall's share
+            held = F64(beta / (1.0 - beta)) * wp.dot(wp.vec3d(nrm), dx)
+            wall_push[vb + j] = wall_push[vb + j] - wp.vec3(held * wp.vec3d(nrm))
     wt_j = inverse_inertia(dev, d, u, vb, j, n, slaved)
     dth = wt_j * (wp.transpose(js) * dls + wp.transpose(ba) * dlb
                   + wp.transpose(bb_prev) * dlb_prev)
@@ -1006,7 +1016,8 @@ def _solve_rods_kernel(split: bool):
             dl = scale * scratch_y[sb + j]
             lam[sb + j] = lam[sb + j] + dl
             apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
-                      bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev)
+                      bj.inv_l, bj.js, bj.ba, dl, inv_l_prev, dls_prev, dlb_prev, bb_prev,
+                      rods.wall_push)
             bb_prev = bj.bb
             dlb_prev = bottom3_d(dl)
             dls_prev = top3_d(dl)

@@ -454,6 +454,7 @@ def apply_updates(
     jac: RowJacobians,
     lam: wp.array(dtype=wp.spatial_vectord),
     scale: wp.array(dtype=wp.float64),
+    wall_push: wp.array(dtype=wp.vec3),
 ):
     """dx = W J^T dlambda for vertex j and dtheta = W_theta J^T dlambda for segment j, with
     the wall's hold of ``solve_rods`` (the proximal vertex stays pinned), dlambda scaled by
@@ -482,4 +483,4 @@ def apply_updates(
         bb_prev = jac.bb[tid - 1]
     apply_row(dev, d, params, u, x, q, contact_normal, slaved, vb, sb, j, n, l_in, l_out,
               jac.inv_l[tid], jac.js[tid], jac.ba[tid], dl, inv_l_prev, dls_prev, dlb_prev,
-              bb_prev)
+              bb_prev, wall_push)

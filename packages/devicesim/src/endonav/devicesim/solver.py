@@ -262,6 +262,20 @@ def kept_for(kept: list, key: tuple, make):
     return kept[0][3]
 
 
+@dataclass(frozen=True)
+class WallLoads:
+    """The wall's load on each rod after a step (``SolverCosseratDirect.wall_loads``), one
+    entry per (env, device), env-major: the largest wall force on one piece of the rod (pieces
+    of at least ``window`` mm from the tip), the sum over its touching pieces, the distal
+    piece's (forces in g mm / s^2 = 1e-6 N), and the deepest vertex beyond the wall (mm, >=
+    0)."""
+
+    peak: wp.array
+    total: wp.array
+    tip: wp.array
+    penetration: wp.array
+
+
 class SolverCosseratDirect:
     """Cosserat rods by XPBD with a direct per-rod solve, wall contact and coaxial coupling."""
 
@@ -298,7 +312,10 @@ class SolverCosseratDirect:
             self._vertex_known = wp.zeros(nv, dtype=wp.vec4)
             self._segment_known = wp.zeros(nv * self.config.chord_points, dtype=wp.vec4)
             self._slaved = wp.zeros(nv, dtype=wp.int32)
+            # the wall's corrections of each vertex over a control step (wall_loads)
+            self._wall_push = wp.zeros(nv, dtype=wp.vec3)
         self._rods = None  # (arrays, RodArrays) of the last solve (_rod_arrays)
+        self._loads: WallLoads | None = None  # wall_loads' outputs
         cfg = self.config
         self.rod_solver = cfg.rod_solver
         if self.rod_solver == "auto":
@@ -451,6 +468,9 @@ class SolverCosseratDirect:
 
     def _launch_step(self, s: State, control: Control, p, launch) -> None:
         """Every launch of one control step, in order, through ``launch``."""
+        m = self.model
+        launch(ck.clear_wall_push, m.n_envs * m.vertices_per_env, device=m.device,
+               inputs=[self._wall_push])
         for _ in range(self.config.substeps):
             self._substep(s, control, p, launch)
         self._check_stretch(s, launch)
@@ -495,7 +515,7 @@ class SolverCosseratDirect:
             launch(ck.restore_lengths, n_rods, device=dev, block_dim=self._rod_block, inputs=[
                 m.layout, m.dev, s.fault, s.material_coords, self._slaved, self._vertex_plane,
                 self._contact_normal, s.positions, int(self.config.length_passes),
-                self._moved])
+                self._moved, self._wall_push])
             self._contain(s, launch, refresh=2)  # planes of the points it moved
             self._carry_inner(s, launch)
         launch(rk.update_velocities, n_vert, device=dev, inputs=[
@@ -510,13 +530,13 @@ class SolverCosseratDirect:
         self._find_contacts(s, s.positions, refresh, launch)
         launch(ck.contain_vertices, n_vert, device=dev, inputs=[
             m.layout, m.dev, s.fault, m.friction, self._vertex_plane, self._x_prev,
-            s.positions, self._contact_normal])
+            s.positions, self._contact_normal, self._wall_push])
         for parity in (0, 1):  # then the vertices they moved back behind their own planes
             launch(ck.contain_midpoints, n_vert, device=dev, inputs=[
                 m.layout, m.dev, s.fault, parity, self._segment_plane, s.positions,
                 self._contact_normal, s.material_coords, self.config.chord_points,
                 self.config.chord_spacing, self._vertex_plane, int(self.config.crease_points),
-                self._crease_plane, self._crease_t])
+                self._crease_plane, self._crease_t, self._wall_push])
 
     def _find_contacts(self, s: State, x, refresh: int, launch) -> None:
         """Contact planes of the points at ``x`` (find_contacts, then find_creases where
@@ -595,20 +615,20 @@ class SolverCosseratDirect:
         launch(rp.apply_updates, m.n_envs * m.segments_per_env, device=m.device, inputs=[
             m.layout, m.dev, p, s.fault, s.inserted_length, s.material_coords, s.positions,
             s.orientations, self._contact_normal, self._slaved, phase, self._y, self._jac,
-            self._lam, self._scale])
+            self._lam, self._scale, self._wall_push])
 
     def _rod_arrays(self, s: State) -> rk.RodArrays:
         """The rod-solve kernels' arrays of State ``s`` (built again only when one of them is
         another array object than last time)."""
         arrays = (self.model.env_insertion_frame, s.rotation, s.material_coords, s.positions,
                   s.orientations, self._lam, self._contact_normal, s.inserted_length,
-                  self._slaved, s.tip_shape, s.laid_rest)
+                  self._slaved, s.tip_shape, s.laid_rest, self._wall_push)
         cached = self._rods
         if cached is not None and all(a is b for a, b in zip(cached[0], arrays, strict=True)):
             return cached[1]
         r = rk.RodArrays()
         (r.insertion_frame, r.rotation, r.u, r.x, r.q, r.lam, r.contact_normal, r.inserted,
-         r.slaved, r.tip_shape, r.laid_rest) = arrays
+         r.slaved, r.tip_shape, r.laid_rest, r.wall_push) = arrays
         self._rods = (arrays, r)
         return r
 
@@ -620,6 +640,34 @@ class SolverCosseratDirect:
         launch(ck.carry_inner, m.n_envs * m.devices[inner].n_vertices, device=m.device,
                inputs=[m.layout, m.dev, s.fault, inner, outer, s.inserted_length, s.rotation,
                        s.material_coords, s.positions, s.orientations, self._slaved])
+
+    def wall_loads(self, state: State, control: Control, dt: float = CONTROL_DT,
+                   window: float = 3.0, stream=None) -> WallLoads:
+        """The vessel wall's load on every rod after the last ``step(state, ..., dt)``
+        (contact_kernels.wall_loads: quasi-static resultant wall forces on pieces of at least
+        ``window`` mm, from the last substep's multipliers; forces in g mm / s^2 = 1e-6 N,
+        lengths in mm), as arrays [n_envs *
+        n_devices] owned by the solver and overwritten by the next call. One launch, no host
+        sync (on ``stream`` where given)."""
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"wall_loads: dt = {dt!r} must be a positive number")
+        if not (math.isfinite(window) and window > 0):
+            raise ValueError(f"wall_loads: window = {window!r} must be a positive length in "
+                             "mm")
+        m = self.model
+        if self._loads is None:
+            with wp.ScopedDevice(m.device):
+                self._loads = WallLoads(*(wp.zeros(m.n_envs * m.n_devices, dtype=float)
+                                          for _ in range(4)))
+        out = self._loads
+        dt_sub = dt / self.config.substeps
+        wp.launch(ck.wall_loads, m.n_envs * m.n_devices, device=m.device, stream=stream,
+                  inputs=[m.layout, m.dev, self.params(dt_sub), m.walls, state.fault,
+                          state.inserted_length, state.material_coords, state.positions,
+                          self._slaved, self._vertex_plane, self._wall_push,
+                          float(1.0 / (self.config.substeps * dt_sub * dt_sub)),
+                          float(window), out.peak, out.total, out.tip, out.penetration])
+        return out
 
     def capture_graph(self, state: State, control: Control, dt: float = CONTROL_DT):
         """Record one in-place control step as a graph (a CUDA graph, or on the CPU Warp's CPU

@@ -1,0 +1,71 @@
+"""Per-episode safety metrics of NavVecEnv (wall forces, tip force, penetration, faults and
+safe success), reported in info and final_info."""
+
+import numpy as np
+import pytest
+import torch
+from test_env_nav import tube_patient
+
+from endonav.devicesim.env import CONTROL_DT, NavConfig, NavVecEnv
+
+KEYS = ("wall_force_peak_N", "wall_force_mean_N", "wall_load_mean_N", "tip_force_peak_N",
+        "time_above_force_s", "penetration_max_mm", "fault_count", "success_safe", "wall_force_peak_guidewire_N")
+
+
+def test_a_still_wire_on_the_axis_of_a_wide_tube_reports_no_load():
+    env = NavVecEnv([tube_patient(radius=6.0)], num_envs=2, split="eval",
+                    config=NavConfig(max_steps=50))
+    _, info = env.reset(seed=0)
+    for k in KEYS:
+        assert k in info and info[k].shape == (2,)
+    for _ in range(3):
+        _, _, _, _, info = env.step(torch.zeros(2, 4))
+    for k in ("wall_force_peak_N", "wall_force_mean_N", "wall_load_mean_N",
+              "tip_force_peak_N", "time_above_force_s", "penetration_max_mm"):
+        assert torch.all(info[k] == 0.0), (k, info[k])
+    assert torch.all(info["fault_count"] == 0)
+
+
+def test_episode_metrics_are_consistent_where_episodes_end():
+    """Pushing and turning in a narrow tube loads the wall; every ended episode has peak >=
+    mean >= 0, time above the threshold within the episode's time, and safe success exactly
+    when it succeeded with the tip force within the limit and no fault."""
+    cfg = NavConfig(max_steps=6, wall_force_threshold_N=1e-5, tip_force_limit_N=1e-3)
+    env = NavVecEnv([tube_patient(radius=1.0, target=(60.0, 60.2))], num_envs=3,
+                    split="eval", config=cfg)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    ended = []
+    for _ in range(13):
+        act = torch.as_tensor(rng.uniform([0.5, -1, 0, 0], [1, 1, 0, 0], (3, 4)),
+                              dtype=torch.float32)
+        _, _, _, _, info = env.step(act)
+        if "final_info" in info:
+            rows = info["_final_info"]
+            ended.append({k: v[rows] for k, v in info["final_info"].items()})
+    assert ended
+    fin = {k: torch.cat([e[k] for e in ended]) for k in ended[0]}
+    peak, mean = fin["wall_force_peak_N"], fin["wall_force_mean_N"]
+    assert torch.all(mean >= 0) and torch.all(fin["tip_force_peak_N"] >= 0)
+    assert torch.all(fin["wall_force_peak_guidewire_N"] <= peak)
+    assert torch.all(peak > 0), "the wire pushed in a 2 mm tube never loaded the wall"
+    assert torch.all(peak >= mean - 1e-9)
+    assert torch.all(fin["wall_load_mean_N"] >= mean - 1e-9)  # all pieces >= the largest
+    assert torch.all(peak >= fin["tip_force_peak_N"])
+    assert torch.all(fin["time_above_force_s"] <= fin["procedure_time_s"] + 1e-6)
+    assert torch.all(fin["time_above_force_s"] > 0)  # the threshold is tiny
+    assert torch.all(torch.isclose(fin["time_above_force_s"] / CONTROL_DT,
+                                   torch.round(fin["time_above_force_s"] / CONTROL_DT)))
+    assert torch.all(fin["penetration_max_mm"] >= 0)
+    assert torch.all((fin["fault_count"] == 0) | (fin["fault_count"] == 1))
+    expect = fin["success"] & (fin["tip_force_peak_N"] <= 1e-3) & (fin["fault_count"] == 0)
+    assert torch.equal(fin["success_safe"], expect)
+    # the next episode starts from zero
+    assert torch.all(info["steps"] <= 6)
+
+
+def test_bad_safety_config_gets_a_clear_error():
+    with pytest.raises(ValueError, match="tip_force_limit_N"):
+        NavConfig(tip_force_limit_N=-1.0)
+    with pytest.raises(ValueError, match="tip_length_mm"):
+        NavConfig(tip_length_mm=float("nan"))
