@@ -34,7 +34,12 @@ autoreset).
 ratio), ``initial_distance`` (d_0), ``path_ratio`` (100 (d_0 - d) / d_0), ``procedure_time_s``
 (steps x 1/7.5 s), ``steps``, ``fault``, ``task_id``, ``config_index``, ``patient``,
 ``target_index`` and ``success_lower_branch`` (A2L/A2R: the tip has entered the CCA's entry
-region or reached the target; other tasks: equal to ``success``).
+region or reached the target; other tasks: equal to ``success``); and the episode's safety
+metrics from the solver's wall loads (devicesim README, Safety metrics): ``wall_force_peak_N``
+(and per device ``wall_force_peak_guidewire_N``, ``wall_force_peak_catheter_N``),
+``wall_force_mean_N``, ``wall_load_mean_N``, ``tip_force_peak_N``, ``time_above_force_s``,
+``penetration_max_mm``, ``fault_count`` and ``success_safe`` (success with the tip force never
+above ``NavConfig.tip_force_limit_N`` and no fault).
 
 **Episodes** (:mod:`endonav.devicesim.tasks`): each reset of sub-environment ``e`` draws its
 next episode from ``(seed, e, counter)``; ``reset(options={"episodes": [...]})`` queues fixed
