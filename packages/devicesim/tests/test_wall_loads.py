@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import warp as wp
 
 from endonav.devicesim import GUIDEWIRE_0035, ModelBuilder, SolverConfig, SolverCosseratDirect
 from endonav.devicesim.vessels import TubeSet
@@ -13,7 +14,7 @@ GAP = 0.3  # mm between the wire and the wall when on the tube's axis
 G = 98_100.0  # mm/s^2 (10 g): the wire sags onto the wall within a few steps
 
 
-def _wire_in_a_horizontal_tube():
+def _wire_in_a_horizontal_tube(device="cpu"):
     """A straight clamped wire section of LENGTH mm (1.25 mm segments) on the axis of a long
     straight tube along +x, gravity along -y; and the same wire in free space."""
     dv = replace(GUIDEWIRE_0035, name="rod", tip_arcs=(), n_vertices=81, min_inserted_length=1.0)
@@ -23,7 +24,7 @@ def _wire_in_a_horizontal_tube():
     tube = TubeSet.from_polyline(pts, np.full(len(pts), dv.radius + GAP))
     b.add_envs([b.add_vasculature(tube)])
     b.add_free_envs(1)
-    return dv, b.finalize("cpu")
+    return dv, b.finalize(device)
 
 
 def test_the_free_end_of_a_wire_lying_on_the_wall_presses_with_its_weight():
@@ -69,3 +70,26 @@ def test_wall_loads_rejects_bad_arguments():
         solver.wall_loads(model.state(), model.control(), window=0.0)
     with pytest.raises(ValueError, match="dt"):
         solver.wall_loads(model.state(), model.control(), dt=float("nan"))
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+def test_the_gpu_reports_the_cpu_loads():
+    """The sagging wire on a GPU (its rod solver there: "pcr", whose update adds the wall
+    hold's share in rod_parallel.apply_updates) reports the CPU's wall loads."""
+    out = {}
+    for device in ("cpu", "cuda:0"):
+        _, model = _wire_in_a_horizontal_tube(device)
+        state, control = model.state(), model.control()
+        solver = SolverCosseratDirect(model, SolverConfig())
+        for _ in range(30):
+            solver.step(state, state, control)
+        loads = solver.wall_loads(state, control, window=3.0)
+        out[device] = {k: getattr(loads, k).numpy().copy()
+                       for k in ("peak", "total", "tip", "penetration")}
+        assert state.fault.numpy().tolist() == [0, 0]
+    # the distal piece lies straight on the floor on both; the suspended span's contact
+    # pattern may differ with the solvers' round-off, so the sums are compared loosely
+    assert np.allclose(out["cuda:0"]["tip"], out["cpu"]["tip"], rtol=0.01, atol=1.0), out
+    for k in ("peak", "total"):
+        assert np.allclose(out["cuda:0"][k], out["cpu"][k], rtol=0.1, atol=1.0), (k, out)
+    assert np.allclose(out["cuda:0"]["penetration"], out["cpu"]["penetration"], atol=0.05)
