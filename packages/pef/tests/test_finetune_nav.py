@@ -77,6 +77,14 @@ def _check_outputs(out, tasks):
             assert row["episodes"] == BUDGET["eval_episodes"] // len(tasks)
             assert 0.0 <= row["sr"] <= 100.0
             assert {"pt", "pr", "sr_std"} <= set(row)
+    # the same test episodes as the periodic evaluation's first (generalist) and last rows
+    log = json.loads((out / "eval_log.json").read_text())
+    assert m["before"]["all"]["sr"] == log[0]["sr"] and m["after"]["all"]["sr"] == log[-1]["sr"]
+    assert m["after"]["per_task"]["A1"]["pr"] == log[-1]["per_task"]["A1"]["pr"]
+    assert len(m["episodes"]["before"]) == len(m["episodes"]["after"]) == BUDGET["eval_episodes"]
+    assert set(m["t_tests"]["per_task"]) == set(tasks)
+    assert m["t_tests"]["all"]["pr"]["n"] == [  # pooled over tasks: the failed episodes
+        sum(not e["success"] for e in m["episodes"][w]) for w in ("after", "before")]
     st = load_state(out / "final_checkpoint")
     assert st["extra"]["finetuned_from"] and st["extra"]["env_steps"] == BUDGET["steps"]
     assert st["config"]["adaptive_horizon"] is True  # the PEF + adaptive-horizon model

@@ -23,8 +23,10 @@ targets (for an unseen Train30-Test10 patient and a patient file: ten per branch
 Train30-Test10 evaluation uses), so the model never trains on the targets it is scored on.
 Other environment factories get the vasculature value as is.
 
-``metrics.json`` holds SR, PT and PR per task (and over all tasks) before fine-tuning (the
-generalist) and at the budget (the final agent), from the same evaluation episodes.
+``metrics.json`` holds SR, PT and PR (mean, std, episodes) per task and over all tasks of the
+generalist and of the agent at the budget, run on the same test episodes (those of the
+periodic evaluation), the two-sided independent-samples t-tests of after against before per
+task and over all tasks (every episode of every task pooled), and the episodes.
 
 Choices (the paper is silent): the copy starts with an empty replay (its own fresh experience
 of the patient), acts with its policy from the first step (no random seed steps) and learns once
@@ -46,6 +48,7 @@ import torch
 
 from . import agent as agents
 from .envs import make_env
+from .evaluation import compare, metrics, run_episodes
 from .experiment import Experiment, ExperimentError
 from .hashing import digest, seed_from, sha256_file
 from .node import NodeStore, write_json_atomic
@@ -207,12 +210,18 @@ def _finetune(spec, source, store, out: Path, exp: Experiment, device: str, thre
                      seed + 7919, lambda s, sr: save(out / "checkpoint", s, sr))
     save(out / "final_checkpoint", res.env_steps, res.log[-1]["sr"])
     env.close()
+    # the generalist and the final agent on the same test episodes, kept for the statistics
+    generalist, _ = agents.load_checkpoint(store.path(source.hash) / "checkpoint", dev)
+    n_eval = int(spec["eval_episodes"])
+    before = run_episodes(generalist, eval_env, n_eval, seed + 7919)
+    after = run_episodes(agent, eval_env, n_eval, seed + 7919)
     eval_env.close()
     names = {c["task_id"]: c[exp.pyramid.task_dimension] for c in spec["configurations"]}
     for row in res.log:  # task names instead of ids, for the figures and the reader
         row["per_task"] = {names[int(k)]: v for k, v in row["per_task"].items()}
     write_json_atomic(out / "eval_log.json", res.log)
-    write_json_atomic(out / "metrics.json", finetune_metrics(res.log, spec))
+    write_json_atomic(out / "metrics.json",
+                      finetune_metrics(before, after, names, spec, res.env_steps))
     from .report import plot_finetune
 
     plot_finetune(res.log, out / "sr_vs_steps.png", out / "sr_heatmap.png",
@@ -229,19 +238,28 @@ def _finetune(spec, source, store, out: Path, exp: Experiment, device: str, thre
     write_json_atomic(out / "DONE.json", {"files": files, "spec": digest(spec)})
 
 
-METRIC_KEYS = ("episodes", "sr", "sr_std", "pt", "pt_std", "pr", "pr_std")
+def finetune_metrics(before: list, after: list, names: dict[int, str], spec: dict,
+                     env_steps: int) -> dict:
+    """SR, PT and PR (mean, std, episodes) per task and over all tasks of the generalist
+    ("before") and of the fine-tuned agent at the budget ("after") on the same test episodes
+    (the seeds of the periodic evaluation: they repeat its first and last rows), with two-sided
+    independent-samples t-tests after vs before per task and over all tasks pooled (every
+    episode of every task), and the episodes themselves."""
+    def summary(eps: list) -> dict:
+        tasks = sorted({e.task_id for e in eps})
+        return {"all": metrics(eps).to_json(),
+                "per_task": {names[t]: metrics([e for e in eps if e.task_id == t]).to_json()
+                             for t in tasks}}
 
-
-def finetune_metrics(log: list[dict], spec: dict) -> dict:
-    """SR, PT and PR per task and over all tasks before fine-tuning (the first evaluation: the
-    generalist) and at the budget (the last: the final agent), on the same episodes."""
-    def pick(row: dict) -> dict:
-        return {"all": {k: row[k] for k in METRIC_KEYS},
-                "per_task": {t: {k: v[k] for k in METRIC_KEYS} for t, v in row["per_task"].items()}}
-
-    return {"format": "endonav-pef-finetune-metrics/1", "method": spec["method"],
+    tasks = sorted({e.task_id for e in before} | {e.task_id for e in after})
+    tests = {names[t]: compare([e for e in after if e.task_id == t],
+                               [e for e in before if e.task_id == t]) for t in tasks}
+    return {"format": "endonav-pef-finetune-metrics/2", "method": spec["method"],
             "vasculature": sorted({str(c.get("vasculature")) for c in spec["configurations"]}),
             "episodes_per_evaluation": spec["eval_episodes"], "seed": spec["seed"],
             "env_factory": spec["env"]["factory"],
-            "before": {"env_steps": log[0]["env_steps"], **pick(log[0])},
-            "after": {"env_steps": log[-1]["env_steps"], **pick(log[-1])}}
+            "before": {"env_steps": 0, **summary(before)},
+            "after": {"env_steps": int(env_steps), **summary(after)},
+            "t_tests": {"per_task": tests, "all": compare(after, before)},
+            "episodes": {"before": [e.to_json() for e in before],
+                         "after": [e.to_json() for e in after]}}
