@@ -1,4 +1,8 @@
-"""Report tables: the best value of each row is bold, in Markdown and LaTeX."""
+"""Report tables: the best value of each row is bold, in Markdown and LaTeX; the Mean row and
+the "all tasks" t-test pool every episode of every task; a report names its environment,
+episodes and training runs."""
+
+import json
 
 from endonav.pef.evaluation import Episode, metrics
 from endonav.pef.report import best_columns, latex_table, markdown_table, metric_table
@@ -115,8 +119,6 @@ def test_a_report_names_its_environment_episodes_and_seeds(tmp_path, tiny_config
     assert "1 training run (seed) per method, experiment seed 3" in md
     assert "**One training run per method:** these p-values" in md
     assert "0/100 outcomes" in md
-    import json
-
     prov = json.loads(paths["provenance"].read_text())
     assert prov["training_runs"] == {"pef": 1, "sac": 1}
     assert prov["episodes"]["sac"] == {"A1": 4, "A2L": 4}
