@@ -9,7 +9,8 @@ from test_env_nav import tube_patient
 from endonav.devicesim.env import CONTROL_DT, NavConfig, NavVecEnv
 
 KEYS = ("wall_force_peak_N", "wall_force_mean_N", "wall_load_mean_N", "tip_force_peak_N",
-        "time_above_force_s", "penetration_max_mm", "fault_count", "success_safe", "wall_force_peak_guidewire_N")
+        "wall_force_step_N", "time_above_force_s", "penetration_max_mm", "fault_count",
+        "success_safe", "wall_force_peak_guidewire_N")
 
 
 def test_a_still_wire_on_the_axis_of_a_wide_tube_reports_no_load():
@@ -69,3 +70,26 @@ def test_bad_safety_config_gets_a_clear_error():
         NavConfig(tip_force_limit_N=-1.0)
     with pytest.raises(ValueError, match="tip_length_mm"):
         NavConfig(tip_length_mm=float("nan"))
+
+
+def test_the_optional_safety_reward_subtracts_the_step_wall_force():
+    """Same seed, same actions: with wall_force_reward_weight w the reward is the paper's less
+    w times the step's largest wall force (N); w = 0 leaves it unchanged."""
+    act = torch.tensor([[1.0, 0.5, 0, 0], [0.8, -1.0, 0, 0]])
+    runs = {}
+    for w in (0.0, 50.0):
+        env = NavVecEnv([tube_patient(radius=1.0, target=(60.0, 60.2))], num_envs=2,
+                        split="eval", config=NavConfig(max_steps=20,
+                                                       wall_force_reward_weight=w))
+        env.reset(seed=3)
+        rows = []
+        for _ in range(4):
+            _, r, _, _, info = env.step(act)
+            rows.append((r.clone(), info["wall_force_step_N"].clone()))
+        runs[w] = rows
+    assert any(bool((f > 0).any()) for _, f in runs[0.0])
+    for (r0, f0), (r1, f1) in zip(runs[0.0], runs[50.0], strict=True):
+        assert torch.equal(f0, f1)  # the physics does not see the reward
+        assert torch.allclose(r1, r0 - 50.0 * f0, atol=1e-6)
+    with pytest.raises(ValueError, match="wall_force_reward_weight"):
+        NavConfig(wall_force_reward_weight=-1.0)

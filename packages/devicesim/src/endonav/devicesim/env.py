@@ -39,7 +39,9 @@ metrics from the solver's wall loads (devicesim README, Safety metrics): ``wall_
 (and per device ``wall_force_peak_guidewire_N``, ``wall_force_peak_catheter_N``),
 ``wall_force_mean_N``, ``wall_load_mean_N``, ``tip_force_peak_N``, ``time_above_force_s``,
 ``penetration_max_mm``, ``fault_count`` and ``success_safe`` (success with the tip force never
-above ``NavConfig.tip_force_limit_N`` and no fault).
+above ``NavConfig.tip_force_limit_N`` and no fault); ``wall_force_step_N`` is the last step's
+largest wall force, which ``NavConfig.wall_force_reward_weight`` > 0 (per N; default 0, the
+paper's reward) subtracts from the reward.
 
 **Episodes** (:mod:`endonav.devicesim.tasks`): each reset of sub-environment ``e`` draws its
 next episode from ``(seed, e, counter)``; ``reset(options={"episodes": [...]})`` queues fixed
@@ -136,12 +138,18 @@ class NavConfig:
     tip_force_limit_N: float = 0.4
     # time_above_force_s counts the steps in which any piece of any device is pressed harder
     wall_force_threshold_N: float = 0.4
+    # optional safety-shaped reward: minus this times the step's largest wall force (per N;
+    # 0, the default, keeps the paper's reward)
+    wall_force_reward_weight: float = 0.0
 
     def __post_init__(self) -> None:
         for key in ("tip_length_mm", "tip_force_limit_N", "wall_force_threshold_N"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(float(v)) and v > 0):
                 raise ValueError(f"NavConfig: {key} = {v!r} must be a positive number")
+        w = self.wall_force_reward_weight
+        if not (isinstance(w, (int, float)) and math.isfinite(float(w)) and w >= 0):
+            raise ValueError(f"NavConfig: wall_force_reward_weight = {w!r} must be a number >= 0")
 
     def device_specs(self) -> tuple[DeviceSpec, ...]:
         if self.devices == "wire":
@@ -674,6 +682,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._ep_pen = zeros(e)
         self._ep_faults = zeros(e, dtype=torch.int64)
         self._loads_views = None  # (WallLoads, its torch views [E, devices])
+        self._step_force = zeros(e)  # the last step's largest piece force
         wpa = wp.from_torch
         self._wp_tip = wpa(self._tip, dtype=wp.vec3)
         self._wp = [wpa(t) for t in (self._env_vasc, self._target_branch, self._target_s)]
@@ -763,6 +772,7 @@ class NavVecEnv(gym.vector.VectorEnv):
             "tip_force_peak_N": tip,
             "time_above_force_s": self._ep_above.to(torch.float32) * CONTROL_DT,
             "penetration_max_mm": self._ep_pen.clone(),
+            "wall_force_step_N": self._step_force * micro,
             "fault_count": fault_count,
             "success_safe": self._success & (tip <= cfg.tip_force_limit_N)
             & (fault_count == 0),
@@ -785,7 +795,8 @@ class NavVecEnv(gym.vector.VectorEnv):
         tip = tip[:, 0]  # the guidewire's distal piece
         pen = pen.amax(dim=1)
         torch.maximum(self._ep_wall_peak, peak, out=self._ep_wall_peak)
-        self._ep_wall_sum += peak.amax(dim=1)
+        self._step_force.copy_(peak.amax(dim=1))
+        self._ep_wall_sum += self._step_force
         self._ep_load_sum += total
         torch.maximum(self._ep_tip_peak, tip, out=self._ep_tip_peak)
         self._ep_above += (peak.amax(dim=1) > self.config.wall_force_threshold_N * 1.0e6).to(
@@ -905,7 +916,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._where(self._steps, mask, 0)
         self._where(self._success, mask, False)
         for acc in (self._ep_wall_peak, self._ep_wall_sum, self._ep_load_sum, self._ep_tip_peak,
-                    self._ep_above, self._ep_pen, self._ep_faults):
+                    self._ep_above, self._ep_pen, self._ep_faults, self._step_force):
             self._where(acc, mask, 0)
         self._where(self._entered, mask, False)
         self._where(self._a_prev, mask, 0.0)
@@ -999,6 +1010,8 @@ class NavVecEnv(gym.vector.VectorEnv):
             # eq. (R)
             reward = (-STEP_PENALTY - PATHLENGTH_WEIGHT * (pl - self._d_prev)
                       + SUCCESS_REWARD * reached.to(torch.float32))
+            if self.config.wall_force_reward_weight > 0:  # optional safety shaping
+                reward = reward - self.config.wall_force_reward_weight * 1.0e-6 * self._step_force
             self._steps += 1
             self._success |= reached
             self._entered |= self._in_entry() & ~fault
