@@ -173,11 +173,10 @@ def test_the_default_method_is_pef_with_the_adaptive_horizon(tiny_config):
     assert default_method(experiment_from_dict(cfg, path="tiny")) == "pef"
 
 
-STEVE = (Path(__file__).resolve().parents[4] / "shared" / "data" / "stEVE_bench_dualdevicenav"
-         / "Centrelines_comb")
+STEVE = (Path(__file__).resolve().parents[3] / "data" / "stEVE_bench_dualdevicenav"
+         / "Centrelines_comb")  # shipped in the repository
 
 
-@pytest.mark.skipif(not STEVE.is_dir(), reason=f"the stEVE centerlines are expected at {STEVE}")
 def test_a_folder_of_slicer_curves_is_a_patient_with_the_five_subtasks():
     from endonav.pef.patient_cache import read_patient_file
 
