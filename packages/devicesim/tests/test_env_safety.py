@@ -93,3 +93,28 @@ def test_the_optional_safety_reward_subtracts_the_step_wall_force():
         assert torch.allclose(r1, r0 - 50.0 * f0, atol=1e-6)
     with pytest.raises(ValueError, match="wall_force_reward_weight"):
         NavConfig(wall_force_reward_weight=-1.0)
+
+
+def test_a_force_trace_peaks_at_the_episode_peak_and_plots(tmp_path):
+    """The per-step trace of one episode: forces >= 0, the tip force's maximum over the trace
+    is the episode's tip_force_peak_N, and the figure is written."""
+    from endonav.devicesim.safety import force_trace, plot_force_trace
+
+    env = NavVecEnv([tube_patient(radius=1.0, target=(60.0, 60.2))], num_envs=1,
+                    split="eval", config=NavConfig(max_steps=6))
+
+    def push(obs, env):
+        return torch.tensor([[1.0, 0.7, 0.0, 0.0]])
+
+    tr = force_trace(env, push)
+    n = len(tr["time_s"])
+    assert 1 <= n <= 6 and tr["final"] is not None
+    assert np.all(tr["wall_force_N"] >= 0) and np.all(tr["tip_force_N"] >= 0)
+    assert np.all(tr["tip_force_N"] <= tr["wall_force_N"] + 1e-9)
+    assert np.isclose(tr["tip_force_N"].max(), tr["final"]["tip_force_peak_N"], rtol=1e-6)
+    assert np.isclose(tr["wall_force_N"].max(), tr["final"]["wall_force_peak_N"], rtol=1e-6)
+    assert np.all(np.diff(tr["time_s"]) > 0)
+    png = plot_force_trace(tr, tmp_path / "forces.png", env.config.tip_force_limit_N)
+    assert png.stat().st_size > 1000
+    with pytest.raises(ValueError, match="env_index"):
+        force_trace(env, push, env_index=3)

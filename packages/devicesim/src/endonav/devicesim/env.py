@@ -39,9 +39,10 @@ metrics from the solver's wall loads (devicesim README, Safety metrics): ``wall_
 (and per device ``wall_force_peak_guidewire_N``, ``wall_force_peak_catheter_N``),
 ``wall_force_mean_N``, ``wall_load_mean_N``, ``tip_force_peak_N``, ``time_above_force_s``,
 ``penetration_max_mm``, ``fault_count`` and ``success_safe`` (success with the tip force never
-above ``NavConfig.tip_force_limit_N`` and no fault); ``wall_force_step_N`` is the last step's
-largest wall force, which ``NavConfig.wall_force_reward_weight`` > 0 (per N; default 0, the
-paper's reward) subtracts from the reward.
+above ``NavConfig.tip_force_limit_N`` and no fault); ``wall_force_step_N`` and
+``tip_force_step_N`` are the last step's largest wall force and tip force; the former, times
+``NavConfig.wall_force_reward_weight`` > 0 (per N; default 0: the paper's reward), is
+subtracted from the reward.
 
 **Episodes** (:mod:`endonav.devicesim.tasks`): each reset of sub-environment ``e`` draws its
 next episode from ``(seed, e, counter)``; ``reset(options={"episodes": [...]})`` queues fixed
@@ -683,6 +684,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._ep_faults = zeros(e, dtype=torch.int64)
         self._loads_views = None  # (WallLoads, its torch views [E, devices])
         self._step_force = zeros(e)  # the last step's largest piece force
+        self._step_tip = zeros(e)  # the last step's guidewire tip force
         wpa = wp.from_torch
         self._wp_tip = wpa(self._tip, dtype=wp.vec3)
         self._wp = [wpa(t) for t in (self._env_vasc, self._target_branch, self._target_s)]
@@ -773,6 +775,7 @@ class NavVecEnv(gym.vector.VectorEnv):
             "time_above_force_s": self._ep_above.to(torch.float32) * CONTROL_DT,
             "penetration_max_mm": self._ep_pen.clone(),
             "wall_force_step_N": self._step_force * micro,
+            "tip_force_step_N": self._step_tip * micro,
             "fault_count": fault_count,
             "success_safe": self._success & (tip <= cfg.tip_force_limit_N)
             & (fault_count == 0),
@@ -799,6 +802,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._ep_wall_sum += self._step_force
         self._ep_load_sum += total
         torch.maximum(self._ep_tip_peak, tip, out=self._ep_tip_peak)
+        self._step_tip.copy_(tip)
         self._ep_above += (peak.amax(dim=1) > self.config.wall_force_threshold_N * 1.0e6).to(
             torch.int64)
         torch.maximum(self._ep_pen, pen, out=self._ep_pen)
@@ -916,7 +920,8 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._where(self._steps, mask, 0)
         self._where(self._success, mask, False)
         for acc in (self._ep_wall_peak, self._ep_wall_sum, self._ep_load_sum, self._ep_tip_peak,
-                    self._ep_above, self._ep_pen, self._ep_faults, self._step_force):
+                    self._ep_above, self._ep_pen, self._ep_faults, self._step_force,
+                    self._step_tip):
             self._where(acc, mask, 0)
         self._where(self._entered, mask, False)
         self._where(self._a_prev, mask, 0.0)
