@@ -194,3 +194,105 @@ def test_fuse_refuses_buffers_of_different_spaces(tmp_path):
     b.save(tmp_path / "b")
     with pytest.raises(BufferFileError, match=r"b: fields"):
         fuse([tmp_path / "a", tmp_path / "b"], tmp_path / "f")
+
+
+def _parents_for_capping(tmp_path):
+    """Two saved parents: one whose ring wrapped (its oldest episode is a stored fragment), one
+    that did not; small chunks so episodes run across chunk files."""
+    parents = []
+    for i, (cap, steps) in enumerate(((23, 60), (500, 31))):
+        b = ReplayBuffer(4, 1, capacity=cap, seed=i)
+        collect(b, steps, offset=float(i), task=i)
+        b.flush()
+        b.save(tmp_path / f"p{i}", chunk_size=5)
+        parents.append(b)
+    return parents
+
+
+def _keys(buf):
+    return list(zip(np.array(buf.sources)[buf.column("source")], buf.column("serial"),
+                    strict=True))
+
+
+def test_capped_fuse_keeps_a_seeded_sample_of_whole_episodes_as_stored(tmp_path):
+    parents = _parents_for_capping(tmp_path)
+    paths = [tmp_path / "p0", tmp_path / "p1"]
+    union = sum(p.size for p in parents)
+    cap = 40
+    assert union > cap + 40
+    fuse(paths, tmp_path / "f", chunk_size=7, capacity=cap, seed=11)
+    fused = ReplayBuffer.load(tmp_path / "f", capacity=cap)
+    sub = read_manifest(tmp_path / "f")["subsample"]
+    assert sub["unit"] == "episode" and sub["union_transitions"] == union
+    assert sub["kept_transitions"] == fused.size and sub["kept_fraction"] == fused.size / union
+    # at most `cap`, short of it by less than the longest episode (the one that did not fit)
+    assert cap - max(EP_LEN) < fused.size <= cap
+    # the selection's episodes are the stored runs of one episode number, across chunk files
+    for j, p in enumerate(parents):
+        runs = buffer_mod.episode_runs(paths[j], read_manifest(paths[j]))
+        ep = p.column("episode")
+        expected = np.diff(np.flatnonzero(np.r_[True, ep[1:] != ep[:-1], True]))
+        assert np.array_equal(runs, expected) and runs.sum() == p.size
+    assert sub["union_episodes"] == sum(
+        len(buffer_mod.episode_runs(q, read_manifest(q))) for q in paths)
+    # every kept transition is one parent's transition, field by field as stored
+    by_key = {k: (j, i) for j, p in enumerate(parents) for i, k in enumerate(_keys(p))}
+    keys = _keys(fused)
+    assert len(set(keys)) == len(keys)
+    for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "task_id",
+                 "env_id", "step"):
+        col = fused.column(name)
+        for r, k in enumerate(keys):
+            j, i = by_key[k]
+            assert np.array_equal(col[r], parents[j].column(name)[i]), (name, k)
+    # whole episodes: each parent episode is kept entirely or not at all
+    kept = set(keys)
+    for j, p in enumerate(parents):
+        ep = p.column("episode")
+        for e in np.unique(ep):
+            inside = {k in kept for k, x in zip(_keys(p), ep, strict=True) if x == e}
+            assert len(inside) == 1, (j, e)
+    # the episodes stay separate runs in the fused buffer: no sequence crosses an episode end
+    b = fused.sample(400, horizon=3, history=2)
+    obs = b.obs.numpy()
+    for f in (0, 1, 3):  # env, episode of that env, parent offset
+        assert (obs[..., f] == obs[0, :, f]).all()
+    assert (np.diff(obs[..., 2], axis=0) == 1).all()
+    # the seed decides the subset: the same seed gives the same files, another seed another
+    fuse(paths, tmp_path / "g", chunk_size=7, capacity=cap, seed=11)
+    fuse(paths, tmp_path / "h", chunk_size=7, capacity=cap, seed=12)
+    again = ReplayBuffer.load(tmp_path / "g", capacity=cap)
+    other = ReplayBuffer.load(tmp_path / "h", capacity=cap)
+    assert _keys(again) == keys
+    assert [c["sha256"] for c in read_manifest(tmp_path / "g")["chunks"]] == [
+        c["sha256"] for c in read_manifest(tmp_path / "f")["chunks"]
+    ]
+    assert set(_keys(other)) != kept
+
+
+def test_fuse_under_its_capacity_drops_nothing(tmp_path):
+    parents = _parents_for_capping(tmp_path)
+    paths = [tmp_path / "p0", tmp_path / "p1"]
+    union = sum(p.size for p in parents)
+    fuse(paths, tmp_path / "whole", chunk_size=7)
+    fuse(paths, tmp_path / "at", chunk_size=7, capacity=union, seed=5)
+    whole, at = read_manifest(tmp_path / "whole"), read_manifest(tmp_path / "at")
+    assert "subsample" not in at and at["num_transitions"] == union
+    assert [c["sha256"] for c in at["chunks"]] == [c["sha256"] for c in whole["chunks"]]
+    # loading a union larger than the capacity asked for is refused, naming the buffer
+    with pytest.raises(BufferFileError, match=r"whole: holds .* more than capacity 10"):
+        ReplayBuffer.load(tmp_path / "whole", capacity=10)
+    with pytest.raises(ValueError, match="capacity must be positive"):
+        fuse(paths, tmp_path / "bad", capacity=0)
+
+
+def test_episode_selection_fits_the_capacity_and_is_uniform():
+    lengths = np.array([5, 7, 3, 5, 7, 3, 20])
+    for seed in range(20):
+        chosen = buffer_mod.select_episodes(lengths, 15, seed)
+        assert lengths[chosen].sum() <= 15 and not chosen[6]  # too long to ever fit
+    assert buffer_mod.select_episodes(lengths, 100, 0).all()
+    counts = np.zeros(6)
+    for seed in range(3000):  # equal lengths: each episode kept about equally often
+        counts += buffer_mod.select_episodes(np.full(6, 4), 8, seed)
+    assert np.allclose(counts / 3000, 2 / 6, atol=0.04)

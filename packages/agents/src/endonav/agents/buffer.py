@@ -408,7 +408,10 @@ class ReplayBuffer:
         n = m["num_transitions"]
         capacity = capacity or max(m.get("capacity", n), n)
         if capacity < n:
-            raise BufferFileError(f"{path}: holds {n} transitions, more than capacity {capacity}")
+            raise BufferFileError(
+                f"{path}: holds {n} transitions, more than capacity {capacity} (to start from "
+                f"a subsample, fuse with capacity={capacity})"
+            )
         buf = cls(m["obs_dim"], m["action_dim"], capacity, device, seed or 0, uuid=m["uuid"])
         buf.sources = list(m["sources"])
         if buf.uuid not in buf.sources:  # a fused buffer records new transitions as itself
@@ -449,6 +452,8 @@ def fuse(
     out: str | os.PathLike,
     chunk_size: int = DEFAULT_CHUNK,
     verify: bool = True,
+    capacity: int | None = None,
+    seed: int = 0,
 ) -> Path:
     """Multiset union of saved buffers (PEF), streamed from disk one chunk at a time.
 
@@ -456,10 +461,20 @@ def fuse(
     episode numbers are renumbered to stay unique, and provenance (source buffer uuid, serial
     number there) is carried through, so a fused buffer can be fused again. In-flight staging
     fragments of the parents are not part of the union (call `flush()` before saving a
-    post-training buffer). Returns the path of the new buffer."""
+    post-training buffer). Returns the path of the new buffer.
+
+    With `capacity` set and a union larger than it, `out` holds a uniform random subsample of
+    whole episodes instead (see `select_episodes`): sequences are sampled within one episode, so
+    dropping single transitions would cut episodes apart, while a kept episode stays intact.
+    The kept episodes keep their parent order and every field as stored (provenance included);
+    the manifest's `subsample` records the union's and the kept sizes and the seed. The
+    selection reads only the parents' `episode` columns (chunk by chunk); the union is never
+    held in memory."""
     parents = [Path(p) for p in parents]
     if not parents:
         raise ValueError("fuse needs at least one buffer")
+    if capacity is not None and int(capacity) <= 0:
+        raise ValueError(f"fuse capacity must be positive, got {capacity}")
     manifests = [read_manifest(p) for p in parents]
     m0 = manifests[0]
     for p, m in zip(parents, manifests, strict=True):
@@ -474,14 +489,34 @@ def fuse(
     spec = {k: (v["dtype"], tuple(v["shape"])) for k, v in m0["fields"].items()}
     out = Path(out)
     fused_uuid = uuidlib.uuid4().hex
+    union = sum(m["num_transitions"] for m in manifests)
+    keep: list[np.ndarray] | None = None  # per parent: a keep mask over its transitions
+    subsample = None
+    if capacity is not None and union > int(capacity):
+        runs = [episode_runs(p, m, verify) for p, m in zip(parents, manifests, strict=True)]
+        lengths = np.concatenate(runs) if runs else np.zeros(0, np.int64)
+        chosen = select_episodes(lengths, int(capacity), seed)
+        keep, at = [], 0
+        for r in runs:
+            keep.append(np.repeat(chosen[at : at + len(r)], r))
+            at += len(r)
+        kept = int(lengths[chosen].sum())
+        subsample = {
+            "unit": "episode", "seed": int(seed), "capacity": int(capacity),
+            "union_transitions": int(union), "union_episodes": int(len(lengths)),
+            "kept_transitions": kept, "kept_episodes": int(chosen.sum()),
+            "kept_fraction": kept / union,
+        }
     with _atomic_dir(out) as tmp:
         writer = _ChunkWriter(tmp, spec, chunk_size)
         episode_offset = 0
-        for p, m in zip(parents, manifests, strict=True):
+        for i, (p, m) in enumerate(zip(parents, manifests, strict=True)):
             remap = np.array([sources.index(s) for s in m["sources"]], np.int32)
             # stream field by field: each parent chunk is read, adjusted, and appended
             for field in spec:
-                for _, _, arr in iter_chunks(p, m, verify=verify, only=field):
+                for _, start, arr in iter_chunks(p, m, verify=verify, only=field):
+                    if keep is not None:
+                        arr = arr[keep[i][start : start + len(arr)]]
                     if field == "episode":
                         arr = arr + episode_offset
                     elif field == "source":
@@ -489,7 +524,7 @@ def fuse(
                     writer.write_field(field, arr)
             episode_offset += m["next_episode"]
         chunks = writer.finish()
-        total = sum(m["num_transitions"] for m in manifests)
+        total = union if subsample is None else subsample["kept_transitions"]
         manifest = {
             "format": FORMAT,
             "version": VERSION,
@@ -497,7 +532,7 @@ def fuse(
             "num_transitions": total,
             "obs_dim": m0["obs_dim"],
             "action_dim": m0["action_dim"],
-            "capacity": total,
+            "capacity": max(total, 1),
             "head": 0,
             "next_episode": episode_offset,
             "next_serial": 0,
@@ -507,8 +542,47 @@ def fuse(
             "staging": {},
             "fused_from": [m["uuid"] for m in manifests],
         }
+        if subsample is not None:
+            manifest["subsample"] = subsample
         _write_json(tmp / "manifest.json", manifest)
     return out
+
+
+def episode_runs(path: Path, manifest: dict, verify: bool = True) -> np.ndarray:
+    """Lengths of the episodes of a saved buffer in storage order (maximal runs of one episode
+    number: an episode cut by the ring counts as the fragment that is stored), streamed from the
+    `episode` column chunk by chunk. They sum to the buffer's number of transitions."""
+    lengths: list[int] = []
+    last = None
+    for _, _, arr in iter_chunks(path, manifest, verify=verify, only="episode"):
+        if len(arr) == 0:
+            continue
+        ep = np.asarray(arr)
+        cut = np.flatnonzero(ep[1:] != ep[:-1]) + 1
+        bounds = np.concatenate([[0], cut, [len(ep)]])
+        counts = np.diff(bounds).tolist()
+        if last is not None and ep[0] == last:
+            lengths[-1] += counts.pop(0)  # the run goes on from the previous chunk
+        lengths += counts
+        last = ep[-1]
+    return np.asarray(lengths, dtype=np.int64)
+
+
+def select_episodes(lengths: np.ndarray, capacity: int, seed: int) -> np.ndarray:
+    """Which episodes a capped fusion keeps (a bool mask over `lengths`): the episodes in a
+    random order drawn from `seed` (NumPy PCG64), taken while the next one still fits in
+    `capacity` transitions. The order is a uniformly random permutation (with episodes of one
+    length, every set of that many episodes is equally likely to be kept; a long episode is
+    somewhat more often the one that no longer fits); the kept total is at most `capacity`,
+    short of it by less than the length of the first episode that does not fit. An episode
+    longer than `capacity` is never kept."""
+    lengths = np.asarray(lengths, dtype=np.int64)
+    order = np.random.default_rng(int(seed)).permutation(len(lengths))
+    fits = np.cumsum(lengths[order]) <= capacity
+    n = int(np.argmin(fits)) if not fits.all() else len(order)
+    chosen = np.zeros(len(lengths), dtype=bool)
+    chosen[order[:n]] = True
+    return chosen
 
 
 # --- file helpers ---------------------------------------------------------------------------

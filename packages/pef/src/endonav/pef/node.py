@@ -6,7 +6,9 @@ that holds its outputs (paper eqs. pef_base_training and pef_layer_training).
       checkpoint/                   the best-SR agent (endonav.agents state directory)
       buffer/                       the post-training replay buffer (endonav.agents format)
       eval_log.json                 every periodic evaluation (SR, PT, PR, per task)
-      metadata.json                 summary: steps, best SR, wall time, throughput, device, code
+      metadata.json                 summary: steps, best SR, wall time, throughput, device,
+                                    code, and `fusion` (size of the parents' union and the
+                                    fraction of it kept as the initial replay)
       DONE.json                     completion marker: sha256 of every file above and the
                                     digests of the parents' outputs this node was trained from
 
@@ -45,13 +47,13 @@ from typing import Any
 
 import torch
 
-from endonav.agents.buffer import BufferFileError, ReplayBuffer, _atomic_dir, fuse
+from endonav.agents.buffer import BufferFileError, ReplayBuffer, _atomic_dir, fuse, read_manifest
 from endonav.agents.checkpoint import CheckpointError, load_state, save_state
 from endonav.agents.train import check_config
 
 from . import agent as agents
 from .envs import make_env
-from .hashing import canonical_json, digest, sha256_file
+from .hashing import canonical_json, digest, seed_from, sha256_file
 from .provenance import code_version, device_name
 from .training import LoopSettings, make_loop
 
@@ -302,10 +304,11 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
 
     if resume is None:
         # B_init: the multiset union of the parents' post-training buffers (eq. pef_layer_inputs)
-        n_init = 0
+        n_init, fusion = 0, None
         if parents:
-            fused = fuse([store.path(p) / "buffer" for p in parents], out / "init_buffer")
-            n_init = agents.buffer_size_on_disk(fused)
+            fusion, n_init = _fuse_parents(parents, store, out / "init_buffer", h,
+                                           None if tr["keep_whole_fusion"]
+                                           else agents.buffer_capacity(agent))
         capacity = n_init + budget
         if not tr["keep_whole_fusion"]:
             capacity = min(capacity, agents.buffer_capacity(agent))
@@ -317,6 +320,7 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
     else:
         tree, buffer = _load_partial(part, h, agent, cfg, device)
         n_init = int(tree["initial_transitions"])
+        fusion = tree.get("fusion")
         log = list(tree["log"])
         past = {"wall_s": float(tree["wall_s"]),
                 "resumed_at": [*tree["resumed_at"], int(tree["loop"]["env_steps"])]}
@@ -346,7 +350,7 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
         _save_partial(part, spec, h, store, loop, buffer, out / "checkpoint", {
             "kind": kind, "config": agents.config_dict(cfg), "agent": agent.state_dict(),
             "loop": loop.state_dict(), "log": log,
-            "initial_transitions": n_init,
+            "initial_transitions": n_init, "fusion": fusion,
             "capacity": int(buffer.capacity), "wall_s": past["wall_s"] + time.time() - t_start,
             "resumed_at": past["resumed_at"]})
 
@@ -367,7 +371,8 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
     meta = {"hash": h, "label": job.get("label", ""), "env_steps": env_steps, "updates": updates,
             "budget": budget, "best_sr": best["sr"], "best_at": best["env_steps"],
             "best_pt": best["pt"], "best_pr": best["pr"], "initial_transitions": n_init,
-            "final_transitions": len(buffer), "wall_s": wall, "env_steps_per_s": env_steps / wall,
+            "final_transitions": len(buffer), "fusion": fusion, "wall_s": wall,
+            "env_steps_per_s": env_steps / wall,
             "resumed_at": past["resumed_at"],
             "device": device_name(device), "code_version": code_version(),
             "torch_threads": torch.get_num_threads()}
@@ -380,6 +385,24 @@ def _train(spec: dict, h: str, out: Path, store: NodeStore, job: dict,
         "hash": h, "files": files, "completed": time.time(),
         "parents": {p: store.output_digest(p) for p in parents}})
     return meta
+
+
+def _fuse_parents(parents: list[str], store: NodeStore, dest: Path, h: str,
+                  capacity: int | None) -> tuple[dict, int]:
+    """Fuse the parents' post-training buffers into `dest`: the whole multiset union, or, with
+    `capacity` set and the union larger, a uniform random subsample of whole episodes of at most
+    `capacity` transitions (`endonav.agents.buffer.fuse`), drawn with a seed derived from the
+    node's hash, so the node's spec determines the subset. Returns the record kept in the
+    node's metadata (`fusion`) and the number of transitions in `dest`."""
+    seed = seed_from(h, "fusion")
+    fuse([store.path(p) / "buffer" for p in parents], dest, capacity=capacity, seed=seed)
+    m = read_manifest(dest)
+    n = int(m["num_transitions"])
+    sub = m.get("subsample")
+    union = int(sub["union_transitions"]) if sub else n
+    return {"union_transitions": union, "kept_transitions": n,
+            "kept_fraction": n / union if union else 1.0, "capped": sub is not None,
+            "capacity": capacity, "seed": seed if sub else None}, n
 
 
 def _save_partial(part: Path, spec: dict, h: str, store: NodeStore, loop, buffer, best: Path,
