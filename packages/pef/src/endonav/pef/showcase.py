@@ -467,7 +467,8 @@ def run(out: str | Path, controller_path: str | Path = CONTROLLER, patients: int
                   f"with the {planner_words} on the CPU; real simulator (devicesim, "
                   f"{ctl.devices}); held-out test targets of {len(specs)} training patient(s), "
                   f"one episode per patient and task, limit {max_steps} steps "
-                  f"({max_steps * CONTROL_DT:.0f} s)")
+                  f"({max_steps * CONTROL_DT:.0f} s); evaluation seed {EVAL_SEED}, one trained "
+                  f"controller (one training seed): a few episodes, not a measurement")
     table = Table(title=f"{ctl.name}, {planner_words}: SR, PT, PR per task")
     for col in ("task", "episodes", "SR %", "PT s (successes)", "PR % (failures)"):
         table.add_column(col, justify="right" if col != "task" else "left")
