@@ -1164,9 +1164,10 @@ def make_env(configurations: Sequence[Mapping], split: str, seed: int, num_envs:
 class NavEnv(gym.Env):
     """One navigation environment (NumPy), a view of a one-wide :class:`NavVecEnv`.
 
-    Registered as ``endonav/Navigation-v0`` (``gymnasium.make("endonav.devicesim.env:
-    endonav/Navigation-v0")`` imports this module first). Without ``patients`` it navigates
-    synthetic patient 0. No autoreset: after an episode ends call ``reset()``.
+    Registered as ``endonav/Navigation-v0`` by ``import endonav.devicesim`` (which importing
+    this module implies); ``gymnasium.make`` passes its keyword arguments to this constructor.
+    Without ``patients`` it navigates synthetic patient 0. No autoreset: after an episode ends
+    call ``reset()``.
     """
 
     metadata = {"render_modes": [], "control_dt": CONTROL_DT}
@@ -1201,6 +1202,3 @@ def _row(info: Mapping) -> dict:
         out[k] = a[0].item() if isinstance(a, np.ndarray) else a
     return out
 
-
-gym.register(id="endonav/Navigation-v0", entry_point="endonav.devicesim.env:NavEnv",
-             disable_env_checker=False)

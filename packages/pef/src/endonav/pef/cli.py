@@ -8,7 +8,8 @@
     pef configs                 (list the shipped configs)
 
 CONFIG is a shipped config name (demo, train10_test0, train30_test10) or a TOML file. The
-experiment root defaults to runs/<experiment name> in the current directory."""
+experiment root defaults to runs/<experiment name> in the current directory. A reader that
+stops early (`pef status CONFIG --json | head -1`) ends the command quietly, exit status 1."""
 
 from __future__ import annotations
 
@@ -300,10 +301,28 @@ def main(argv: list[str] | None = None) -> int:
     c.set_defaults(fn=cmd_configs)
     args = p.parse_args(argv)
     try:
-        return args.fn(args)
+        rc = args.fn(args)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
+        return rc
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 1
     except (ExperimentError, RunError, ValueError, RuntimeError) as err:
         print(f"pef: {err}", file=sys.stderr)
         return 1
+
+
+def _quiet_stdout() -> None:
+    """The reader of stdout has gone (``pef status --json | head -1``): point stdout at devnull
+    so that the interpreter's last flush at exit finds nothing to write and prints no
+    traceback (Python docs, signal module, "Note on SIGPIPE")."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout without a file descriptor
+        pass
 
 
 if __name__ == "__main__":
