@@ -33,16 +33,18 @@ def tube_patient(radius=3.0, start=20.0, target=(30.0, 30.2), pid="tube"):
     return NavPatient.make(pid, tree, {"A1": region})
 
 
-def make(n=2, radius=3.0, split="eval", max_steps=None, seed=0):
+def make(n=2, radius=3.0, split="eval", max_steps=None, seed=0, settle_steps=6):
     return NavVecEnv([tube_patient(radius)], num_envs=n, split=split, seed=seed,
-                     config=NavConfig(max_steps=max_steps))
+                     config=NavConfig(max_steps=max_steps, settle_steps=settle_steps))
 
 
 def test_reward_is_the_paper_equation_of_the_pathlength_change():
     env = make(n=2, radius=3.0)  # diameter 6 mm: not reached in the steps below
     obs, info = env.reset(seed=0)
     d_prev = info["distance"].clone()
-    assert torch.allclose(d_prev, torch.full((2,), 10.0), atol=0.3)
+    # laid with the tip 10 mm before the target; settled, the angled tip's bend puts the tip
+    # point a fraction of a millimetre back
+    assert torch.all((d_prev > 10.0) & (d_prev < 10.6))
     changes = []
     for a0 in (0.25, -0.25, 0.0):
         act = torch.tensor([[a0, 0.0, 0.0, 0.0], [a0 / 2, 0.5, 0.0, 0.0]])
@@ -116,7 +118,7 @@ def test_same_seed_same_trajectory_and_reset_mask():
 
 
 def test_observation_layout_and_range():
-    env = make(n=1, radius=3.0)
+    env = make(n=1, radius=3.0, settle_steps=0)  # laid straight: the tracked points 2 mm apart
     obs, _ = env.reset(seed=0)
     assert obs.shape == (1, 18) and obs.dtype == torch.float32
     assert torch.all(obs.abs() <= 1.0)
@@ -154,7 +156,7 @@ def branching_env():
 
     pat = NavPatient.make("p0", synth_patient(0)[0], None, variants=2, seed=7)
     return NavVecEnv([pat], num_envs=12, split="train", seed=3,
-                     config=NavConfig(devices="wire+catheter"))
+                     config=NavConfig(devices="wire+catheter", settle_steps=0))
 
 
 def _reference_start(env, ep):
@@ -256,3 +258,42 @@ def test_a_step_with_resets_makes_one_host_sync():
     assert calls == {"__bool__": 3}
     assert all(tr.all() and "final_obs" in info for _, _, _, tr, info in out)
     assert out[-1][4]["steps"].tolist() == [0, 0, 0]
+
+
+def test_settled_starts_are_at_rest_and_laid_ones_spring():
+    """Devices laid on the centreline of a bent vessel relax towards their own shape; the
+    settled bank starts an episode from where they came to rest: a zero action then leaves
+    the wire tip in place, where the laid start's tip moves millimetres in the first step."""
+    from endonav.vessel_builder.synth import synth_patient
+
+    pat = NavPatient.make("p0", synth_patient(0)[0], None)
+    cfgs = [{"vasculature": "p0", "task": t} for t in ("A3L", "A2R", "A1")]
+    moved = {}
+    for settle in (0, 6):
+        env = NavVecEnv([pat], num_envs=3, split="eval", seed=1, configurations=cfgs,
+                        config=NavConfig(devices="wire+catheter", settle_steps=settle,
+                                         start_positions=2))
+        env.reset(seed=1)
+        tip = env._tip.clone()
+        env.step(torch.zeros(3, 4))
+        moved[settle] = (env._tip - tip).norm(dim=1)
+        if settle:
+            assert env.start_faults == 0
+            # every start is one of the two centres of its start region (sampler and device)
+            for e, ep in enumerate(env.episodes):
+                assert ep == env.sampler.episode(e, 0, 1)
+    assert moved[0].max() > 2.0
+    assert moved[6].max() < 0.3
+
+
+def test_start_bins_quantise_the_start_draw():
+    from endonav.devicesim.tasks import EpisodeSampler
+
+    pat = tube_patient(3.0)
+    s = EpisodeSampler([pat], make(n=1, settle_steps=0).targets, "eval", 0, 1, start_bins=4)
+    assert [s.start_bin(b) for b in (0, 2**30 - 1, 2**30, 2**32 - 1)] == [0, 0, 1, 3]
+    assert s.start_fraction(2**31) == 0.625
+    with pytest.raises(ValueError, match="start_bins"):
+        EpisodeSampler([pat], s.targets, "eval", 0, 1, start_bins=-1)
+    with pytest.raises(ValueError, match="settle_steps"):
+        NavConfig(settle_steps=1.5)

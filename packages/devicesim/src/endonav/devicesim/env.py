@@ -64,6 +64,7 @@ inspection only.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 from collections.abc import Mapping, Sequence
@@ -127,6 +128,12 @@ class NavConfig:
     view: object = "AP"  # C-arm view of the observation: "AP", "LAT" or (lao_deg, cranial_deg)
     variants: int = 4  # augmentation copies per patient (training only)
     catheter_behind_mm: float = 10.0  # catheter tip this far behind the wire tip at the start
+    # episode starts (README, Navigation environments): the devices laid along the centerline
+    # relax for this many zero-action control steps before the first observation (0: start
+    # from the laid shape), from a bank of settled shapes built with the environment at
+    # ``start_positions`` points per start region and augmentation copy
+    settle_steps: int = 6
+    start_positions: int = 8
     friction: float = 0.1
     solver: SolverConfig = field(default_factory=SolverConfig)
     use_graph: bool = True  # replay the physics step as a CUDA graph (GPU only)
@@ -148,6 +155,10 @@ class NavConfig:
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(float(v)) and v > 0):
                 raise ValueError(f"NavConfig: {key} = {v!r} must be a positive number")
+        for key, lo in (("settle_steps", 0), ("start_positions", 1)):
+            v = getattr(self, key)
+            if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= lo):
+                raise ValueError(f"NavConfig: {key} = {v!r} must be an int >= {lo}")
         w = self.wall_force_reward_weight
         if not (isinstance(w, (int, float)) and math.isfinite(float(w)) and w >= 0):
             raise ValueError(f"NavConfig: wall_force_reward_weight = {w!r} must be a number >= 0")
@@ -539,6 +550,19 @@ class EpisodeTables:
             self._paths[key] = (len(pts) - 1, float(arc[-1] - graph.branch_length[bi]))
         return self._paths[key]
 
+    def start_arc(self, srow: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(path index, arc along it) of start draws ``u`` in [0, 1) of start rows ``srow``
+        (device tensors of one shape [N]): the knots' piecewise-linear map."""
+        ku = self.knot_u[srow]
+        j = (torch.searchsorted(ku, u.unsqueeze(1), right=True) - 1).clamp_min(0)
+        j = torch.minimum(j, (self.knot_n[srow] - 2).unsqueeze(1))
+        u0, u1 = ku.gather(1, j), ku.gather(1, j + 1)
+        ka = self.knot_arc[srow]
+        a0, a1 = ka.gather(1, j), ka.gather(1, j + 1)
+        t = torch.where(u1 > u0, (u.unsqueeze(1) - u0) / (u1 - u0), 0.0).clamp(0.0, 1.0)
+        arc = (a0 + t * (a1 - a0)).squeeze(1)
+        return self.knot_path[srow].gather(1, j).squeeze(1), arc
+
     def start_of(self, ep: Episode) -> tuple[int, float]:
         """(path index, arc along it) of a given episode's start (host; queued episodes)."""
         env = self.env
@@ -575,8 +599,9 @@ class NavVecEnv(gym.vector.VectorEnv):
             raise ValueError("NavVecEnv: at least one patient is needed")
         self.targets = targets or build_target_set(
             {p.id: (p.tree, p.regions) for p in self.patients}, seed, unseen)
+        bins = self.config.start_positions if self.config.settle_steps else 0
         self.sampler = EpisodeSampler(self.patients, self.targets, split, seed, self.num_envs,
-                                      configurations)
+                                      configurations, start_bins=bins)
         self.max_steps = int(self.config.max_steps or (TRAIN_STEPS if split == "train"
                                                          else EVAL_STEPS))
         self.device = str(wp.get_device(device))
@@ -596,6 +621,10 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._needs_reset = True
         if self._stream is not None:  # tables were built on torch's stream; ours reads them
             torch.cuda.synchronize(self.torch_device)
+        self._bank = None
+        if self.config.settle_steps:
+            with self._torch_stream():
+                self._settle_starts()
 
     # -------------------------------------------------------------------- construction
     def _build_physics(self) -> None:
@@ -859,15 +888,11 @@ class NavVecEnv(gym.vector.VectorEnv):
         else:
             v = torch.zeros_like(ci)
         srow = tb.c_start_base[ci] + v
-        ku = tb.knot_u[srow]
-        j = (torch.searchsorted(ku, u.unsqueeze(1), right=True) - 1).clamp_min(0)
-        j = torch.minimum(j, (tb.knot_n[srow] - 2).unsqueeze(1))
-        u0, u1 = ku.gather(1, j), ku.gather(1, j + 1)
-        ka = tb.knot_arc[srow]
-        a0, a1 = ka.gather(1, j), ka.gather(1, j + 1)
-        t = torch.where(u1 > u0, (u.unsqueeze(1) - u0) / (u1 - u0), 0.0).clamp(0.0, 1.0)
-        arc = (a0 + t * (a1 - a0)).squeeze(1)
-        pid = tb.knot_path[srow].gather(1, j).squeeze(1)
+        bins = self.sampler.start_bins
+        if bins:  # the start part, as EpisodeSampler.start_bin
+            kb = (episode_bits(seed, e, k, 0, key) * bins) >> 32
+            u = (kb.to(torch.float64) + 0.5) / bins
+        pid, arc = tb.start_arc(srow, u)
         drawn = mask
         plan_idx = torch.full_like(ci, -1)
         if self._next_plan < len(self._plan):  # an evaluation plan: host, in env order
@@ -885,7 +910,12 @@ class NavVecEnv(gym.vector.VectorEnv):
                         raise ValueError(f"NavVecEnv: queued episode {j_plan} ({ep}) does not "
                                          "match the sampler's configurations and targets")
                     p, a = tb.start_of(ep)
-                    rows.append((env_i, ep.config_index, ep.target_index, var, p, a, j_plan))
+                    b = -1
+                    if self._bank is not None:  # the bank's settled start nearest to it
+                        row = int(tb.start_base[ep.config_index]) + var
+                        b = row * bins + int(np.argmin(np.abs(self._bank_arc[row] - a)))
+                    rows.append((env_i, ep.config_index, ep.target_index, var, p, a, j_plan,
+                                 b))
                 self._next_plan += len(envs)
                 h = np.array(rows, dtype=np.float64)
                 idx = torch.as_tensor(h[:, 0].astype(np.int64), device=self.torch_device)
@@ -898,6 +928,8 @@ class NavVecEnv(gym.vector.VectorEnv):
                 ci, ti, v, pid, arc, plan_idx = (put(ci, 1), put(ti, 2), put(v, 3),
                                                  put(pid, 4), put(arc, 5), put(plan_idx, 6))
                 srow = tb.c_start_base[ci] + v
+                if self._bank is not None:
+                    kb = put(srow * bins + kb, 7) - srow * bins
                 drawn = mask & (plan_idx < 0)
         trow = tb.c_target_base[ci] + ti * tb.c_n_var[ci] + v
         g = tb.c_vasc[ci] + v
@@ -927,6 +959,17 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._where(self._a_prev, mask, 0.0)
         self._started |= mask
         self._counter += drawn.to(torch.int64)
+        if self._bank is None:
+            self._lay(mask, pid, arc)
+        else:
+            self._lay_mask.copy_(mask)
+            b = (srow * bins + kb).clamp(0, len(self._bank_arc.reshape(-1)) - 1)
+            for view, bank in zip(self._bank_views, self._bank, strict=True):
+                view.copy_(torch.where(mask.unsqueeze(1), bank[b], view))
+
+    def _lay(self, mask: torch.Tensor, pid: torch.Tensor, arc: torch.Tensor) -> None:
+        """Lay the rods of the envs in ``mask`` along path ``pid`` to arc ``arc``
+        (:func:`lay_rods_kernel`), at rest in that shape (``relax_envs``)."""
         self._lay_mask.copy_(mask)
         self._lay_path.copy_(pid)
         self._lay_arc.copy_(arc)
@@ -940,6 +983,57 @@ class NavVecEnv(gym.vector.VectorEnv):
                       m.layout, m.dev, self._lay_inputs[0], m.env_insertion_frame,
                       self.state.rotation, self.state.orientations, self.state.laid_rest,
                       self.state.tip_shape])
+
+    def _physics_step(self) -> None:
+        if self._graph is not None:
+            wp.capture_launch(self._graph, stream=self._stream)
+        else:
+            self.solver.step(self.state, self.state, self.control, CONTROL_DT)
+
+    def _settle_starts(self) -> None:
+        """The bank of settled starts: for every start row (configuration, variant) and each of
+        the sampler's ``start_bins`` start points, the rods laid along the centerline and left
+        ``settle_steps`` zero-action control steps to relax (in rounds of ``num_envs``), kept as
+        a copy of every per-environment array of the State. A start that faults while settling
+        keeps its laid shape (counted in ``start_faults``)."""
+        tb, bins, e = self.ep_tables, self.sampler.start_bins, self.num_envs
+        n_rows = int(tb.n_var.sum())
+        total = n_rows * bins
+        dev = self.torch_device
+        row = torch.arange(total, device=dev) // bins
+        u = ((torch.arange(total, device=dev) % bins).to(torch.float64) + 0.5) / bins
+        pid_all, arc_all = tb.start_arc(row, u)
+        g_all = torch.as_tensor(tb.graph_of, device=dev)[row]
+        st = self.state
+        arrays = [getattr(st, f.name) for f in dataclasses.fields(st)
+                  if isinstance(getattr(st, f.name), wp.array)]
+        self._bank_views = [wp.to_torch(a).view(e, -1) for a in arrays]
+        self._bank = [torch.empty((total, v.shape[1]), dtype=v.dtype, device=dev)
+                      for v in self._bank_views]
+        self._ctl_t.zero_()
+        self._ctl_r.zero_()
+        ids = torch.arange(e, device=dev)
+        faults = 0
+        for lo in range(0, total, e):
+            n = min(e, total - lo)
+            mask = ids < n
+            idx = (lo + ids).clamp_max(total - 1)
+            g = g_all[idx]
+            self._where(self._env_vasc, mask, g.to(self._env_vasc.dtype))
+            self._where(self._ins_point, mask, tb.g_point[g])
+            self._where(self._ins_frame, mask, tb.g_frame[g])
+            self._lay(mask, pid_all[idx], arc_all[idx])
+            self._where(self._fault, ~mask, 1)  # envs past the last start: frozen
+            laid = [v[:n].clone() for v in self._bank_views]
+            for _ in range(self.config.settle_steps):
+                self._physics_step()
+            bad = self._fault[:n].to(torch.bool).unsqueeze(1)
+            faults += int(bad.sum())
+            for view, bank, lv in zip(self._bank_views, self._bank, laid, strict=True):
+                bank[lo:lo + n] = torch.where(bad, lv, view[:n])
+        self._fault.zero_()
+        self.start_faults = faults
+        self._bank_arc = arc_all.view(n_rows, bins).cpu().numpy()
 
     def _first_observation(self, mask: torch.Tensor, p_t: torch.Tensor) -> None:
         """After _begin + _measure: d_0 and p_{t-1} of the new episodes."""
@@ -1000,10 +1094,7 @@ class NavVecEnv(gym.vector.VectorEnv):
             if len(self.specs) > 1:
                 self._ctl_t[:, 1] = a[:, 2] * MAX_TRANSLATION_MM_S
                 self._ctl_r[:, 1] = a[:, 3] * rot
-        if self._graph is not None:
-            wp.capture_launch(self._graph, stream=self._stream)
-        else:
-            self.solver.step(self.state, self.state, self.control, CONTROL_DT)
+        self._physics_step()
         with self._torch_stream():
             self._accumulate_safety()
             fault = self._fault.to(torch.bool)

@@ -255,14 +255,19 @@ class EpisodeSampler:
     ``configurations``: dicts with ``vasculature`` (a patient id) and ``task`` (and optionally
     ``task_id``, else the task's index in ``TASKS``); by default every patient x every subtask
     it has. ``split``: "train" (training targets, augmentation), "eval" (training targets, no
-    augmentation) or "test" (test targets, no augmentation).
+    augmentation) or "test" (test targets, no augmentation). ``start_bins`` > 0: start points
+    only at the centres of that many equal parts of each start region (the environment keeps
+    one settled device shape per part, :class:`endonav.devicesim.env.NavConfig`); 0: anywhere.
     """
 
     def __init__(self, patients: Sequence[NavPatient], targets: TargetSet, split: str,
                  seed: int, num_envs: int, configurations: Sequence[Mapping] | None = None,
-                 augment: bool = True) -> None:
+                 augment: bool = True, start_bins: int = 0) -> None:
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
+        if not (isinstance(start_bins, (int, np.integer)) and start_bins >= 0):
+            raise ValueError(f"EpisodeSampler: start_bins = {start_bins!r} must be an int >= 0")
+        self.start_bins = int(start_bins)
         self.patients = list(patients)
         self.targets = targets
         self.split = split
@@ -300,8 +305,19 @@ class EpisodeSampler:
         u, ti, var = (episode_bits(seed, env, counter, j, key) for j in range(3))
         n_var = len(self.patients[self.configurations[ci]["patient"]].variants)
         variant = 1 + ((var * (n_var - 1)) >> 32) if (self.augment and n_var > 1) else 0
-        return self._make(ci, u / 2.0**32, (ti * len(self.target_lists[ci])) >> 32, variant,
-                          env, counter)
+        return self._make(ci, self.start_fraction(u), (ti * len(self.target_lists[ci])) >> 32,
+                          variant, env, counter)
+
+    def start_bin(self, bits: int) -> int:
+        """The start part (of ``start_bins``) that 32 random bits choose: ``bits * K >> 32``."""
+        return (int(bits) * self.start_bins) >> 32
+
+    def start_fraction(self, bits: int) -> float:
+        """The fraction of the start region (in [0, 1)) that 32 random bits choose: the centre
+        of their part with ``start_bins``, else ``bits / 2**32``."""
+        if self.start_bins:
+            return (self.start_bin(bits) + 0.5) / self.start_bins
+        return int(bits) / 2.0**32
 
     def _make(self, ci: int, u: float, ti: int, variant: int, env: int = -1,
               counter: int = -1) -> Episode:
@@ -315,7 +331,10 @@ class EpisodeSampler:
         c = self.configurations[ci]
         pat = self.patients[c["patient"]]
         region = pat.regions[c["task"]]
-        start = locate_in_region(region.start, rng.random(1))[0]
+        u = rng.random(1)
+        if self.start_bins:
+            u = (np.floor(u * self.start_bins) + 0.5) / self.start_bins
+        start = locate_in_region(region.start, u)[0]
         targets = self.target_lists[ci]
         ti = int(rng.integers(len(targets))) if target_index is None else int(target_index)
         n_var = len(pat.variants)
