@@ -39,6 +39,7 @@ import numpy as np
 
 from endonav.vessel_builder.augment import FACTOR_RANGE, Augmentation, augment
 from endonav.vessel_builder.regions import TASKS, Interval, TaskRegion, task_regions
+from endonav.vessel_builder.tree import TreeError
 
 TARGETS_PER_BRANCH = 10  # targets drawn per patient and subtask
 TRAIN_TARGETS = 5  # of those, for a patient that is trained on (the rest are its test targets)
@@ -212,8 +213,14 @@ class NavPatient:
     def make(cls, pid: str, tree, regions: Mapping[str, TaskRegion] | None = None,
              variants: int = 0, seed: int = 0,
              factor_range: tuple[float, float] = FACTOR_RANGE) -> NavPatient:
-        """``variants`` stretched copies drawn from ``(seed, pid)`` besides the tree itself."""
-        regions = dict(regions) if regions else task_regions(tree)
+        """``variants`` stretched copies drawn from ``(seed, pid)`` besides the tree itself.
+        Without ``regions`` they are derived from the labels; a tree whose labels give none (a
+        vessel segment imported without the aortic arch) is refused with a TreeError."""
+        try:
+            regions = dict(regions) if regions else task_regions(tree)
+        except TreeError as err:
+            raise TreeError(f"patient {pid!r} has none of the task regions the navigation env "
+                            f"needs ({', '.join(TASKS)}): {err}") from None
         rng = np.random.default_rng([int(seed), _key(pid), _key("augmentation")])
         augs = (Augmentation(),) + tuple(Augmentation.draw(rng, factor_range)
                                          for _ in range(int(variants)))

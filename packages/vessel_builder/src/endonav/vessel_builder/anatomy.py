@@ -1,8 +1,11 @@
 """Anatomical labels for branches that came without one, from topology and the patient axes.
 
-:func:`infer_labels` needs a tree oriented from the insertion (femoral access) with at least one
-common carotid named (``LCCA`` or ``RCCA``), as the Slicer importer produces from file names.
-The rules, applied in this order (each labelled branch records the rule that named it):
+:func:`infer_labels` works on a tree oriented from the insertion (femoral access) and starts
+from the *arch landmarks*: at least one common carotid labelled ``LCCA`` or ``RCCA`` (by the
+Slicer importer from the file names or a labels file). A tree without them (an iliac or carotid
+bifurcation drawn on its own, a coronary tree, a phantom's test piece) is returned unchanged: the
+step finds nothing, which :func:`has_arch_landmarks` tells beforehand. With them, the rules,
+applied in this order (each labelled branch records the rule that named it):
 
 1. **CCA into ICA.** A named common carotid longer than 150 mm whose end has no ICA/ECA split
    was drawn through the bifurcation into the ICA. It is cut where its radius first drops below
@@ -31,11 +34,21 @@ The rules, applied in this order (each labelled branch records the rule that nam
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
-from .tree import Branch, Label, TreeError, VesselTree
+from .tree import Branch, Label, VesselTree
 
 CCA_THROUGH_ICA_MM = 150.0
+ARCH_LANDMARKS = (Label.LCCA, Label.RCCA)  # label inference starts from one of these
+NO_LANDMARKS = "not inferred: no branch labelled LCCA or RCCA (the arch landmarks)"
+
+
+def has_arch_landmarks(labels: Iterable[str | None]) -> bool:
+    """Whether ``labels`` (e.g. ``tree.labels``) hold an arch landmark, LCCA or RCCA, so that
+    :func:`infer_labels` has something to start from."""
+    return any(lab in ARCH_LANDMARKS for lab in labels)
 
 
 def _side(tree: VesselTree, point: np.ndarray, ref: np.ndarray) -> str:
@@ -85,12 +98,14 @@ def _split_long_cca(tree: VesselTree, rules: dict[str, str]) -> VesselTree:
 
 
 def infer_labels(tree: VesselTree) -> tuple[VesselTree, dict[str, str]]:
-    """Label the ``other`` branches of ``tree``; returns the new tree and the rule per branch."""
+    """Label the ``other`` branches of ``tree``; returns the new tree and the rule per branch.
+
+    Without an arch landmark (no branch labelled LCCA or RCCA) nothing can be inferred: the tree
+    comes back unchanged and every ``other`` branch's rule says so (:data:`NO_LANDMARKS`).
+    """
     rules: dict[str, str] = {}
-    named = [b for b in tree.branches if b.label in (Label.LCCA, Label.RCCA)]
-    if not named:
-        raise TreeError(f"tree {tree.name!r}: label inference needs a branch named LCCA or RCCA "
-                        "(from the file names)")
+    if not has_arch_landmarks(tree.labels):
+        return tree, {b.name: NO_LANDMARKS for b in tree.branches if b.label == Label.OTHER}
     tree = _split_long_cca(tree, rules)
     labels = {b.name: b.label for b in tree.branches}
 

@@ -1,6 +1,7 @@
 """``vessel-builder``: the command line of endonav.vessel_builder.
 
     vessel-builder import-slicer DIR --out P.usda      Slicer curves -> patient
+                   [--labels infer|none|FILE] [--insertion CURVE]
     vessel-builder synth --seed S --out P.usda         synthetic fused patient
     vessel-builder dataset --patients N --seed S --out DIR
     vessel-builder info P.usda                         JSON summary
@@ -8,7 +9,7 @@
     vessel-builder export P.usda --out P.obj|P.stl     lumen mesh for other tools
 
 Every failure caused by the input exits with status 2 and one line on stderr naming the file and
-the problem.
+the problem. Warnings (no labels inferred, no task regions) are one line on stderr.
 """
 
 from __future__ import annotations
@@ -30,7 +31,15 @@ def _write(path: Path, tree, mesh, regions, overwrite: bool) -> None:
     write_patient(path, tree, mesh=mesh, regions=regions)
 
 
-def _mesh_and_regions(tree, args):
+def _warn(parts: list[str]) -> None:
+    """One warning line on stderr for everything worth saying about one command."""
+    if parts:
+        print(f"vessel-builder: warning: {'; '.join(parts)}", file=sys.stderr)
+
+
+def _mesh_and_regions(tree, args, warnings: list[str] | None = None):
+    """The lumen mesh (unless ``--no-mesh``) and the task regions; when the labels give no
+    regions the reason is added to ``warnings`` (printed here if it is None)."""
     from .mesh import lumen_mesh
     from .regions import task_regions
 
@@ -38,18 +47,25 @@ def _mesh_and_regions(tree, args):
     try:
         regions = task_regions(tree)
     except TreeError as e:
-        print(f"vessel-builder: warning: no task regions ({e})", file=sys.stderr)
         regions = {}
+        if warnings is None:
+            _warn([f"no task regions ({e})"])
+        else:
+            warnings.append(f"no task regions ({e})")
     return mesh, regions
 
 
 def cmd_import_slicer(args) -> int:
     from .slicer import import_slicer
 
-    tree, report = import_slicer(args.dir, tolerance_mm=args.tolerance, insertion=args.insertion)
-    mesh, regions = _mesh_and_regions(tree, args)
+    tree, report = import_slicer(args.dir, tolerance_mm=args.tolerance, insertion=args.insertion,
+                                 labels=args.labels)
+    warnings = list(report.warnings)
+    mesh, regions = _mesh_and_regions(tree, args, warnings)
     _write(Path(args.out), tree, mesh, regions, args.overwrite)
+    _warn(warnings)
     summary = report.as_dict()
+    summary["warnings"] = warnings
     summary["out"] = args.out
     summary["tasks"] = list(regions)
     print(json.dumps(summary, indent=1))
@@ -88,9 +104,28 @@ def cmd_dataset(args) -> int:
     return 0
 
 
+def _tasks_note(tree, regions) -> str | None:
+    """Why tasks are missing from a patient file (None when it has all five)."""
+    from .regions import TASKS, task_regions
+
+    missing = [t for t in TASKS if t not in regions]
+    if not missing:
+        return None
+    what = "no task regions" if len(missing) == len(TASKS) else f"no {', '.join(missing)}"
+    try:
+        derivable = [t for t in task_regions(tree) if t in missing]
+    except TreeError as e:
+        return f"{what}: {e}"
+    if derivable:
+        return f"{what} in the file (the labels would give {', '.join(derivable)})"
+    return f"{what}: the labels have no vessels for them"
+
+
 def patient_info(path: Path) -> dict:
-    """The summary `vessel-builder info` prints."""
+    """The summary `vessel-builder info` prints; ``missing_tasks`` and ``tasks_note`` say which
+    task regions the patient lacks and why (a patient without the arch labels has none)."""
     from .mesh import lumen_mesh
+    from .regions import TASKS
     from .usd import read_patient
 
     p = read_patient(path)
@@ -112,6 +147,8 @@ def patient_info(path: Path) -> dict:
         "tasks": {t: {"start": [[iv.branch, round(iv.s0, 3), round(iv.s1, 3)] for iv in r.start],
                       "finish": [[iv.branch, round(iv.s0, 3), round(iv.s1, 3)] for iv in r.finish]}
                   for t, r in p.regions.items()},
+        "missing_tasks": [t for t in TASKS if t not in p.regions],
+        "tasks_note": _tasks_note(tree, p.regions),
         "metadata": tree.metadata,
     }
 
@@ -162,6 +199,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--tolerance", type=float, default=1.0, help="end matching distance, mm")
     p.add_argument("--insertion", default=None, help="curve whose free end is the access")
+    p.add_argument("--labels", default="infer", metavar="infer|none|FILE",
+                   help="labels from the file names and inferred (infer, the default), none "
+                        "(every branch 'other'), or a JSON/TOML file mapping curve names to "
+                        "labels (the rest inferred)")
     common(p)
     p.set_defaults(fn=cmd_import_slicer)
 

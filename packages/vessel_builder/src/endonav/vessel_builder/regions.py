@@ -100,14 +100,16 @@ def descending_aorta_top(tree: VesselTree) -> tuple[list[Branch], float]:
     length there (mm along the aorta from where the aorta begins)."""
     aorta_names = {b.name for b in tree.with_label(Label.AORTA)}
     if not aorta_names:
-        raise TreeError(f"tree {tree.name!r}: no aorta-labelled branch, cannot place task regions")
+        raise TreeError(f"tree {tree.name!r}: no aorta-labelled branch, cannot place task regions "
+                        "(the tasks run up the aorta and through the arch into the carotids)")
     # arch branches leaving the aorta: their origin nodes, in order along the aortic path
     arch_kids = [b for b in tree.branches if b.name not in aorta_names
                  and tree.parent(b.name) is not None and tree.parent(b.name).name in aorta_names
                  and b.label not in (Label.RCIA, Label.LCIA, Label.RIIA, Label.LIIA, Label.REIA,
                                      Label.LEIA, Label.RFA, Label.LFA)]
     if not arch_kids:
-        raise TreeError(f"tree {tree.name!r}: no branch leaves the aorta, cannot find the arch")
+        raise TreeError(f"tree {tree.name!r}: no branch leaves the aorta, cannot find the arch "
+                        "(the task regions are placed from it)")
     lsa = [b for b in arch_kids if b.label == Label.LSA]
     pick = lsa or arch_kids
     first = min(pick, key=lambda b: len(tree.path_from_root(b.name)))

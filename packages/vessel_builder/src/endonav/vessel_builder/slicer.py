@@ -8,23 +8,29 @@
    drawn from the side of a vessel) splits that curve there.
 2. **One piece must connect everything.** Curves that do not connect to the rest are an error
    naming the files.
-3. **The root is the insertion.** By default the right common femoral end (see
+3. **The root is the insertion.** By default the right common femoral end when the curves
+   carry an arch landmark (LCCA or RCCA), else the widest free end (see
    :func:`_choose_insertion`); ``insertion="name"`` picks the free end of another curve.
 4. **Cycles are cut.** Centerlines of a vertebrobasilar confluence (both vertebrals ending at
    the basilar) form a loop; the branch that closes it (the one farther from the insertion
    along the centerlines) keeps its end as a free end, reported in ``ImportReport.cycles_cut``.
-5. **Labels** come from the file names where a name is a known label (``... - LCCA.mrk.json``)
-   and are inferred elsewhere by :func:`endonav.vessel_builder.anatomy.infer_labels`.
+5. **Labels** come from the file names where a name is a known label (``... - LCCA.mrk.json``),
+   or from a labels file (:func:`read_labels`), and are inferred elsewhere by
+   :func:`endonav.vessel_builder.anatomy.infer_labels`. Inference starts from an arch landmark
+   (a curve labelled LCCA or RCCA); without one it finds nothing, the other branches stay
+   ``other`` and ``ImportReport.warnings`` says so: any connected set of curves imports.
 
-Every problem in a file (malformed JSON, missing Radius, NaN, radius <= 0, units not mm) raises
-:class:`SlicerError` with the file name and the problem in one line.
+Every problem in a file (malformed JSON, missing Radius, NaN, radius <= 0, units not mm; in a
+labels file an unknown curve or label) raises :class:`SlicerError` with the file name and the
+problem in one line.
 """
 
 from __future__ import annotations
 
 import json
 import re
-from collections.abc import Sequence
+import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,7 +38,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 
+from .anatomy import has_arch_landmarks, infer_labels
 from .tree import Branch, CoordinateFrame, Label, TreeError, VesselTree
+
+LABEL_FILE_SUFFIXES = (".json", ".toml")
 
 
 class SlicerError(TreeError):
@@ -61,12 +70,16 @@ class ImportReport:
     insertion: str = ""
     labels: dict[str, str] = field(default_factory=dict)  # branch -> how its label was decided
     largest_snap_mm: float = 0.0
+    label_source: str = "file names"  # "file names", "none", "labels file P", "labels mapping"
+    warnings: list[str] = field(default_factory=list)  # e.g. label inference found nothing
 
     def as_dict(self) -> dict:
+        """The report as plain JSON-able data (the ``import-slicer`` command prints it)."""
         return {"files": self.files, "free_ends": [list(e) for e in self.free_ends],
                 "splits": [list(s) for s in self.splits], "cycles_cut": self.cycles_cut,
-                "insertion": self.insertion, "labels": self.labels,
-                "largest_snap_mm": self.largest_snap_mm}
+                "insertion": self.insertion, "label_source": self.label_source,
+                "labels": self.labels, "largest_snap_mm": self.largest_snap_mm,
+                "warnings": self.warnings}
 
 
 # ---------------------------------------------------------------------------- one file
@@ -145,6 +158,83 @@ def _label_from_name(stem: str) -> str | None:
         if w.upper() in by_upper:
             return by_upper[w.upper()]
     return None
+
+
+def _check_label_map(doc: object, where: str) -> dict[str, str]:
+    """``doc`` as curve name -> label, labels spelled as :class:`Label` spells them."""
+    if not isinstance(doc, Mapping):
+        raise SlicerError(f"{where}: must map curve names to labels (a JSON object or TOML "
+                          f"table), not a {type(doc).__name__}")
+    if not doc:
+        raise SlicerError(f"{where}: maps no curve to a label (for no labels at all use 'none')")
+    known = {lab.value.lower(): lab.value for lab in Label}
+    out: dict[str, str] = {}
+    for key, value in doc.items():
+        if not isinstance(value, str):
+            raise SlicerError(f"{where}: key {key!r}: the label must be a string, got {value!r}")
+        lab = known.get(value.strip().lower())
+        if lab is None:
+            raise SlicerError(f"{where}: key {key!r}: unknown label {value!r} (known labels: "
+                              f"{', '.join(known.values())})")
+        out[str(key)] = lab
+    return out
+
+
+def read_labels(path: str | Path) -> dict[str, str]:
+    """Read a labels file: a JSON object or a TOML table mapping curve names to labels.
+
+    ``{"curve_17": "LCCA", "Centerline curve (5).mrk.json": "RCIA"}`` in JSON, or
+    ``curve_17 = "LCCA"`` in TOML (the suffix, ``.json`` or ``.toml``, picks the format). Labels
+    are :class:`~endonav.vessel_builder.tree.Label` values, case ignored (``"lcca"`` is
+    ``LCCA``). Which curve a key names is checked by :func:`import_slicer`. Any problem raises
+    :class:`SlicerError` naming the file (and the key).
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in LABEL_FILE_SUFFIXES:
+        raise SlicerError(f"{path}: a labels file must end in {' or '.join(LABEL_FILE_SUFFIXES)} "
+                          "(or give 'infer' or 'none')")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SlicerError(f"{path}: labels file not found") from None
+    except UnicodeDecodeError as e:
+        raise SlicerError(f"{path}: labels file is not UTF-8 text ({e})") from None
+    except OSError as e:
+        raise SlicerError(f"{path}: labels file cannot be read ({e.strerror or e})") from None
+    try:
+        doc = json.loads(text) if suffix == ".json" else tomllib.loads(text)
+    except json.JSONDecodeError as e:
+        raise SlicerError(f"{path}: not valid JSON ({e})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SlicerError(f"{path}: not valid TOML ({e})") from None
+    return _check_label_map(doc, str(path))
+
+
+def _labels_from_map(label_map: Mapping[str, str], where: str, curves: Sequence[SlicerCurve],
+                     names: Sequence[str]) -> list[str | None]:
+    """The label of each curve from a checked map whose keys are curve names (the short branch
+    name, the file name, or the file name without ``.mrk.json``)."""
+    ids: dict[str, set[int]] = {}
+    for i, (c, nm) in enumerate(zip(curves, names, strict=True)):
+        for key in (nm, c.name, Path(c.source).name):
+            ids.setdefault(key, set()).add(i)
+    out: list[str | None] = [None] * len(curves)
+    given_by: list[str | None] = [None] * len(curves)
+    for key, lab in label_map.items():
+        hit = ids.get(key, set())
+        if not hit:
+            raise SlicerError(f"{where}: key {key!r} is not one of the curves (their names: "
+                              f"{', '.join(names)}; file names work too)")
+        if len(hit) > 1:
+            raise SlicerError(f"{where}: key {key!r} names several curves "
+                              f"({', '.join(names[i] for i in sorted(hit))}); use their names")
+        i = hit.pop()
+        if out[i] is not None and out[i] != lab:
+            raise SlicerError(f"{where}: keys {given_by[i]!r} and {key!r} both name curve "
+                              f"{names[i]!r}, with different labels ({out[i]}, {lab})")
+        out[i], given_by[i] = lab, key
+    return out
 
 
 def _branch_names(stems: Sequence[str]) -> list[str]:
@@ -243,13 +333,36 @@ def _end_radius(p: _Piece, at_end: bool) -> float:
 
 def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float = 1.0,
                   insertion: str | None = None, infer: bool = True,
-                  name: str | None = None) -> tuple[VesselTree, ImportReport]:
+                  name: str | None = None,
+                  labels: str | Path | Mapping[str, str] = "infer",
+                  ) -> tuple[VesselTree, ImportReport]:
     """Join Slicer curves (a folder of ``*.mrk.json`` or a list of files) into one tree.
 
     ``insertion`` names the curve (file stem or short branch name) whose free end is the
-    access; by default the right femoral end is found as described in :func:`_choose_insertion`.
-    ``infer=False`` leaves unnamed branches labelled ``other``.
+    access; by default it is found as described in :func:`_choose_insertion`.
+
+    ``labels``: ``"infer"`` takes labels from the file names and infers the rest
+    (:func:`~endonav.vessel_builder.anatomy.infer_labels`); ``"none"`` labels every branch
+    ``other`` (file names are not read for labels); a path to a labels file (:func:`read_labels`)
+    or a mapping of curve names to labels replaces the file names, the rest is then inferred as
+    with ``"infer"``. Keys of a labels file must name curves of this import. ``infer=False``
+    skips the inference (labels only from the file names or the file). Inference needs an arch
+    landmark (a curve labelled LCCA or RCCA); without one the other branches stay ``other``
+    and ``ImportReport.warnings`` holds one line saying so.
     """
+    # label_map: curve name -> label, named in errors as `where`; label_source for the report
+    label_map, where, label_source = None, "", "file names"
+    if isinstance(labels, Mapping):
+        where = label_source = "labels mapping"
+        label_map = _check_label_map(labels, where)
+    elif isinstance(labels, str) and labels in ("infer", "none"):
+        label_source = "none" if labels == "none" else label_source
+    elif isinstance(labels, str | Path):
+        where, label_source = str(labels), f"labels file {labels}"
+        label_map = read_labels(labels)
+    else:
+        raise SlicerError(f"labels must be 'infer', 'none', a labels file or a mapping, not "
+                          f"{labels!r}")
     if tolerance_mm <= 0 or not np.isfinite(tolerance_mm):
         raise SlicerError(f"tolerance must be a positive distance in mm, got {tolerance_mm}")
     if isinstance(source, str | Path):
@@ -266,11 +379,18 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
             raise SlicerError("no curve files given")
         tree_name = name or files[0].parent.name
     curves = [read_curve(f) for f in files]
-    report = ImportReport(files=[str(f) for f in files])
+    report = ImportReport(files=[str(f) for f in files], label_source=label_source)
     systems = {c.file_system for c in curves}
     names = _branch_names([c.name for c in curves])
-    pieces = [_Piece(nm, _label_from_name(c.name), c.points, c.radii, c.source)
-              for nm, c in zip(names, curves, strict=True)]
+    if label_map is not None:
+        given = _labels_from_map(label_map, where, curves, names)
+    elif label_source == "none":
+        given = [None] * len(curves)
+    else:
+        given = [_label_from_name(c.name) for c in curves]
+    arch = has_arch_landmarks(given)
+    pieces = [_Piece(nm, lab, c.points, c.radii, c.source)
+              for nm, lab, c in zip(names, given, curves, strict=True)]
     pieces = _split_t_junctions(pieces, tolerance_mm, report)
 
     # nodes: clusters of piece ends
@@ -305,7 +425,8 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
                           f"({n_comp} separate pieces); raise the tolerance or fix the curves")
 
     degree = np.bincount(edge_nodes.ravel(), minlength=n_nodes)
-    root_piece, root_at_end = _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion)
+    root_piece, root_at_end = _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion,
+                                                arch)
     root = int(edge_nodes[root_piece, 1 if root_at_end else 0])
     report.insertion = pieces[root_piece].name
     dist = dijkstra(w, indices=root)
@@ -364,24 +485,37 @@ def import_slicer(source: str | Path | Sequence[str | Path], tolerance_mm: float
                                 "file_systems": sorted(systems), "tolerance_mm": tolerance_mm})
     for b in tree.branches:
         if b.label != Label.OTHER:
-            report.labels[b.name] = "file name"
-    if infer:
-        from .anatomy import infer_labels
-
+            report.labels[b.name] = "file name" if label_map is None else label_source
+    if label_source == "none":
+        report.labels.update({b.name: "labels 'none': not taken from the file names, not inferred"
+                              for b in tree.branches})
+    elif infer:
         tree, rules = infer_labels(tree)
         report.labels.update(rules)
+        if not arch:
+            n_other = sum(b.label == Label.OTHER for b in tree.branches)
+            src = "the file names" if label_map is None else label_source
+            report.warnings.append(
+                f"{tree_name}: no curve labelled LCCA or RCCA in {src}, so no anatomical labels "
+                f"were inferred (the branches keep their curve names and {n_other} of "
+                f"{len(tree.branches)} are labelled 'other': a labels file can name them)")
     return tree, report
 
 
-def _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion):
+def _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion, arch=True):
     """Which free end is the access: ``(piece index, whether it is the piece's last point)``.
 
-    By default: find the two ends of the longest centerline path in the tree; the femoral one is
-    the one with the wider vessel (femoral ~4 mm radius against ~1-2 mm intracranially). The
-    superior axis runs from it to the other end. Candidates are free ends in the lowest 15% of
-    the tree's extent along that axis whose radius is at least half the femoral end's; of them
-    the one furthest to the patient's right (from the named L/R curves; otherwise the widest)
-    is the insertion, as the right common femoral is the usual access.
+    Without an arch landmark among the labels (``arch=False``: a vessel segment, not a femoral
+    to carotid tree) it is the widest free end (median radius of its last five points), the
+    proximal end of a tree that narrows as it branches; ends within 1% of the widest count as
+    equal and the first of them in file order (a curve's start before its end) wins.
+
+    With one, by default: find the two ends of the longest centerline path in the tree; the
+    femoral one is the one with the wider vessel (femoral ~4 mm radius against ~1-2 mm
+    intracranially). The superior axis runs from it to the other end. Candidates are free ends
+    in the lowest 15% of the tree's extent along that axis whose radius is at least half the
+    femoral end's; of them the one furthest to the patient's right (from the named L/R curves;
+    otherwise the widest) is the insertion, as the right common femoral is the usual access.
     """
     free = [(i, k) for i in range(len(pieces)) for k in (0, 1) if degree[edge_nodes[i, k]] == 1]
     if insertion is not None:
@@ -396,6 +530,9 @@ def _choose_insertion(pieces, edge_nodes, degree, node_pos, w, insertion):
         return min(hits, key=lambda h: node_pos[edge_nodes[h[0], h[1]]][0])  # deterministic
     if not free:
         raise SlicerError("the curves have no free end to insert from")
+    if not arch:
+        radii = [_end_radius(pieces[i], bool(k)) for i, k in free]
+        return free[next(j for j, r in enumerate(radii) if r >= 0.99 * max(radii))]
     free_nodes = [int(edge_nodes[i, k]) for i, k in free]
     d0 = dijkstra(w, indices=free_nodes[0])
     a = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
@@ -444,7 +581,10 @@ def _left_axis(items, sup: np.ndarray) -> np.ndarray | None:
 def _infer_frame(branches: Sequence[Branch], insertion_point: np.ndarray,
                  system: str) -> CoordinateFrame:
     """Patient axes from the data: superior along the principal axis of all centerline points,
-    pointing away from the insertion; left from the named sides (else the convention's)."""
+    pointing away from the insertion; left from the named sides, else the convention's left
+    made perpendicular to it, or, where that is within 30 degrees of the superior axis (a piece
+    lying along the file's x axis), the second principal axis turned towards the convention's
+    left."""
     pts = np.vstack([b.points for b in branches])
     # principal axis of all centerline points, pointing away from the insertion
     c = pts.mean(axis=0)
@@ -452,9 +592,11 @@ def _infer_frame(branches: Sequence[Branch], insertion_point: np.ndarray,
     sup = vt[0] if (c - insertion_point) @ vt[0] > 0 else -vt[0]
     left = _left_axis(branches, sup)
     if left is None:
-        std = CoordinateFrame.standard(system)
-        left = np.array(std.left) - (np.array(std.left) @ sup) * sup
-        left /= np.linalg.norm(left)
+        std_left = np.array(CoordinateFrame.standard(system).left)
+        left = std_left - (std_left @ sup) * sup
+        if np.linalg.norm(left) < 0.5:
+            left = vt[1] if vt[1] @ std_left >= 0 else -vt[1]
+        left = left / np.linalg.norm(left)
     anterior = np.cross(left, sup)
     return CoordinateFrame(system, tuple(float(x) for x in sup), tuple(float(x) for x in left),
                            tuple(float(x) for x in anterior))
