@@ -113,11 +113,11 @@ def main(argv=None) -> int:
           if args.data == STAND_IN else
           {"dataset": args.data, "device": args.device, "devices": args.devices})
     t0 = time.time()
-    env = make_env(configs, "train", args.seed, args.num_envs, **kw)
     eval_env = make_env(configs, "test", args.seed + 1, args.eval_envs, **kw)
+    if args.policy != "agent":  # no training environment
+        return reference(args, out, eval_env, time.time() - t0)
+    env = make_env(configs, "train", args.seed, args.num_envs, **kw)
     build_s = time.time() - t0
-    if args.policy != "agent":
-        return reference(args, out, eval_env, build_s)
     obs_dim = int(env.single_observation_space.shape[0])
     act_dim = int(env.single_action_space.shape[0])
     agent = make_agent(args.algo, obs_dim, act_dim, 200, cfg, args.device)

@@ -297,3 +297,20 @@ def test_start_bins_quantise_the_start_draw():
         EpisodeSampler([pat], s.targets, "eval", 0, 1, start_bins=-1)
     with pytest.raises(ValueError, match="settle_steps"):
         NavConfig(settle_steps=1.5)
+
+
+def test_the_start_bank_does_not_depend_on_how_it_was_settled():
+    """One environment settles its starts on a second model of six; six environments settle
+    them on their own: every environment's rods are independent, so the banks are equal."""
+    from endonav.vessel_builder.synth import synth_patient
+
+    pat = NavPatient.make("p0", synth_patient(0)[0], None)
+    cfgs = [{"vasculature": "p0", "task": t} for t in ("A3L", "A2R", "A1")]
+    banks = []
+    for n in (1, 6):
+        env = NavVecEnv([pat], num_envs=n, split="eval", seed=1, configurations=cfgs,
+                        config=NavConfig(devices="wire+catheter", start_positions=2))
+        banks.append(env._bank)
+    assert len(banks[0]) == len(banks[1]) == 10  # every per-environment array of State
+    for a, b in zip(*banks, strict=True):
+        assert a.shape[0] == 6 and torch.equal(a, b)

@@ -49,8 +49,10 @@ next episode from ``(seed, e, counter)``; ``reset(options={"episodes": [...]})``
 episodes (an evaluation plan) that sub-environments take in order as they reset
 (``plan_index`` tells which), and ``reset(options={"reset_mask": mask})`` restarts only the
 masked ones. The devices are placed along the centerline path from the insertion to the start
-point (the wire tip on it, the catheter ``catheter_behind_mm`` behind it), straight tips, at
-rest.
+point (the wire tip on it, the catheter ``catheter_behind_mm`` behind it), straight tips, and
+left to settle (``NavConfig.settle_steps`` zero-action control steps, taken once per start
+point when the environment is built: a bank of ``start_positions`` settled starts per start
+region and augmentation copy, copied into the State on reset).
 
 **On the device**: starting episodes needs no host work (except while a plan is queued). The
 draws are a counter hash that torch evaluates for all sub-environments at once, bit for bit
@@ -579,6 +581,46 @@ class EpisodeTables:
 # ---------------------------------------------------------------------------------------------
 
 
+# environments per round when the start bank is settled on a model of its own (env.py
+# _settle_starts): one round for most single-task configurations on a GPU
+SETTLE_BATCH = 1024
+
+
+class _Rods:
+    """A model's per-environment arrays as the environment's start code uses them: State and
+    Control, torch views of the insertion and vasculature per environment, the laying
+    kernel's inputs, and every per-environment State array as a [E, -1] view."""
+
+    def __init__(self, env: NavVecEnv, model, state=None, control=None) -> None:
+        e, dev = model.n_envs, env.torch_device
+        self.model = model
+        self.state = state if state is not None else model.state(reset=False)
+        self.control = control if control is not None else model.control()
+        st = self.state
+        self.views = [wp.to_torch(getattr(st, f.name)).view(e, -1)
+                      for f in dataclasses.fields(st) if isinstance(getattr(st, f.name), wp.array)]
+        ct = self.control.torch()
+        self.ctl_t = ct["translation_speed"].view(e, len(env.specs))
+        self.ctl_r = ct["rotation_speed"].view(e, len(env.specs))
+        self.env_vasc = wp.to_torch(model.walls.env_vasculature)
+        self.ins_point = wp.to_torch(model.env_insertion_point).view(e, 3)
+        self.ins_frame = wp.to_torch(model.env_insertion_frame).view(e, 4)
+        self.fault = wp.to_torch(st.fault)
+        self.lay_mask = torch.zeros(e, dtype=torch.int32, device=dev)
+        self.lay_path = torch.zeros(e, dtype=torch.int32, device=dev)
+        self.lay_arc = torch.zeros(e, dtype=torch.float64, device=dev)
+        tb, (dev_int, dev_f) = env.ep_tables, env._lay_keep
+        wpa = wp.from_torch
+        self.lay_inputs = [
+            wpa(self.lay_mask), wpa(self.lay_path), wpa(self.lay_arc),
+            wpa(tb.path_first), wpa(tb.path_count), wpa(tb.path_arc),
+            wpa(tb.path_pts, dtype=wp.vec3d), model.env_insertion_frame, wpa(dev_int),
+            wpa(dev_f), len(env.specs), model.vertices_per_env, model.segments_per_env,
+            st.positions, st.velocities, st.orientations, st.angular_velocities,
+            st.material_coords, st.inserted_length, st.rotation, st.fault]
+        self._keep = tb  # the tables the kernel inputs view
+
+
 class NavVecEnv(gym.vector.VectorEnv):
     """Batched navigation subtasks on devicesim (module docstring)."""
 
@@ -727,9 +769,6 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._started = zeros(e, dtype=torch.bool)
         self.plan_index = torch.full((e,), -1, dtype=torch.int64, device=dev)
         self.ep_tables = EpisodeTables(self)
-        self._lay_mask = zeros(e, dtype=torch.int32)
-        self._lay_path = zeros(e, dtype=torch.int32)
-        self._lay_arc = zeros(e, dtype=torch.float64)
         tb, m = self.ep_tables, self.model
         dev_int = torch.tensor([[s.n_vertices, m.vertex_offsets[d], m.segment_offsets[d]]
                                 for d, s in enumerate(self.specs)], dtype=torch.int32, device=dev)
@@ -738,14 +777,7 @@ class NavVecEnv(gym.vector.VectorEnv):
                               for d, s in enumerate(self.specs)], dtype=torch.float64,
                              device=dev)
         self._lay_keep = (dev_int, dev_f)
-        st = self.state
-        self._lay_inputs = [
-            wpa(self._lay_mask), wpa(self._lay_path), wpa(self._lay_arc),
-            wpa(tb.path_first), wpa(tb.path_count), wpa(tb.path_arc),
-            wpa(tb.path_pts, dtype=wp.vec3d), m.env_insertion_frame, wpa(dev_int), wpa(dev_f),
-            len(self.specs), m.vertices_per_env, m.segments_per_env, st.positions,
-            st.velocities, st.orientations, st.angular_velocities, st.material_coords,
-            st.inserted_length, st.rotation, st.fault]
+        self._rods = _Rods(self, m, self.state, self.control)
 
     # -------------------------------------------------------------------- helpers
     def _torch_stream(self):
@@ -761,7 +793,7 @@ class NavVecEnv(gym.vector.VectorEnv):
         self._tip.copy_(pts[:, 0])
         self.tables.launch(self._wp_tip, self._wp[0], self._wp[1], self._wp[2], self._wp_T,
                            *self._wp_out, stream=self._stream,
-                           mask=self._lay_inputs[0] if only_laid else None)
+                           mask=self._rods.lay_inputs[0] if only_laid else None)
         return self.fluoro(pts, self._env_vasc.long())
 
     def _in_entry(self) -> torch.Tensor:
@@ -962,27 +994,29 @@ class NavVecEnv(gym.vector.VectorEnv):
         if self._bank is None:
             self._lay(mask, pid, arc)
         else:
-            self._lay_mask.copy_(mask)
+            self._rods.lay_mask.copy_(mask)
             b = (srow * bins + kb).clamp(0, len(self._bank_arc.reshape(-1)) - 1)
             for view, bank in zip(self._bank_views, self._bank, strict=True):
                 view.copy_(torch.where(mask.unsqueeze(1), bank[b], view))
 
-    def _lay(self, mask: torch.Tensor, pid: torch.Tensor, arc: torch.Tensor) -> None:
+    def _lay(self, mask: torch.Tensor, pid: torch.Tensor, arc: torch.Tensor,
+             rods: _Rods | None = None) -> None:
         """Lay the rods of the envs in ``mask`` along path ``pid`` to arc ``arc``
-        (:func:`lay_rods_kernel`), at rest in that shape (``relax_envs``)."""
-        self._lay_mask.copy_(mask)
-        self._lay_path.copy_(pid)
-        self._lay_arc.copy_(arc)
-        wp.launch(lay_rods_kernel, dim=self.num_envs * len(self.specs), device=self.device,
-                  stream=self._stream, inputs=self._lay_inputs)
+        (:func:`lay_rods_kernel`), at rest in that shape (``relax_envs``); ``rods``: another
+        model's arrays (the start bank's), else the environment's own."""
+        r = rods or self._rods
+        r.lay_mask.copy_(mask)
+        r.lay_path.copy_(pid)
+        r.lay_arc.copy_(arc)
+        wp.launch(lay_rods_kernel, dim=r.model.n_envs * len(self.specs), device=self.device,
+                  stream=self._stream, inputs=r.lay_inputs)
         # the laid shape is the rods' rest shape at first; they relax to their own over
         # SolverConfig.shape_relax_time (endonav.devicesim.solver.relax_envs)
-        m = self.model
-        wp.launch(capture_laid_rest, dim=self.num_envs * len(self.specs), device=self.device,
+        m, st = r.model, r.state
+        wp.launch(capture_laid_rest, dim=m.n_envs * len(self.specs), device=self.device,
                   stream=self._stream, inputs=[
-                      m.layout, m.dev, self._lay_inputs[0], m.env_insertion_frame,
-                      self.state.rotation, self.state.orientations, self.state.laid_rest,
-                      self.state.tip_shape])
+                      m.layout, m.dev, r.lay_inputs[0], m.env_insertion_frame, st.rotation,
+                      st.orientations, st.laid_rest, st.tip_shape])
 
     def _physics_step(self) -> None:
         if self._graph is not None:
@@ -993,10 +1027,13 @@ class NavVecEnv(gym.vector.VectorEnv):
     def _settle_starts(self) -> None:
         """The bank of settled starts: for every start row (configuration, variant) and each of
         the sampler's ``start_bins`` start points, the rods laid along the centerline and left
-        ``settle_steps`` zero-action control steps to relax (in rounds of ``num_envs``), kept as
-        a copy of every per-environment array of the State. A start that faults while settling
-        keeps its laid shape (counted in ``start_faults``)."""
-        tb, bins, e = self.ep_tables, self.sampler.start_bins, self.num_envs
+        ``settle_steps`` zero-action control steps to relax, kept as a copy of every
+        per-environment array of the State. Settled in rounds of ``num_envs`` on the
+        environment's own model, or, where that is fewer than ``SETTLE_BATCH`` and fewer than
+        the starts, on a second model of up to ``SETTLE_BATCH`` environments over the same
+        vasculatures. A start that faults while settling keeps its laid shape (counted in
+        ``start_faults``)."""
+        tb, bins = self.ep_tables, self.sampler.start_bins
         n_rows = int(tb.n_var.sum())
         total = n_rows * bins
         dev = self.torch_device
@@ -1004,14 +1041,18 @@ class NavVecEnv(gym.vector.VectorEnv):
         u = ((torch.arange(total, device=dev) % bins).to(torch.float64) + 0.5) / bins
         pid_all, arc_all = tb.start_arc(row, u)
         g_all = torch.as_tensor(tb.graph_of, device=dev)[row]
-        st = self.state
-        arrays = [getattr(st, f.name) for f in dataclasses.fields(st)
-                  if isinstance(getattr(st, f.name), wp.array)]
-        self._bank_views = [wp.to_torch(a).view(e, -1) for a in arrays]
+        self._bank_views = self._rods.views
+        rods, step = self._rods, self._physics_step
+        batch = min(total, SETTLE_BATCH)
+        if self.num_envs < batch:
+            rods = _Rods(self, self.model.with_envs(batch))
+            solver = SolverCosseratDirect(rods.model, self.config.solver)
+
+            def step():
+                solver.step(rods.state, rods.state, rods.control, CONTROL_DT)
         self._bank = [torch.empty((total, v.shape[1]), dtype=v.dtype, device=dev)
-                      for v in self._bank_views]
-        self._ctl_t.zero_()
-        self._ctl_r.zero_()
+                      for v in rods.views]
+        e = rods.model.n_envs
         ids = torch.arange(e, device=dev)
         faults = 0
         for lo in range(0, total, e):
@@ -1019,17 +1060,19 @@ class NavVecEnv(gym.vector.VectorEnv):
             mask = ids < n
             idx = (lo + ids).clamp_max(total - 1)
             g = g_all[idx]
-            self._where(self._env_vasc, mask, g.to(self._env_vasc.dtype))
-            self._where(self._ins_point, mask, tb.g_point[g])
-            self._where(self._ins_frame, mask, tb.g_frame[g])
-            self._lay(mask, pid_all[idx], arc_all[idx])
-            self._where(self._fault, ~mask, 1)  # envs past the last start: frozen
-            laid = [v[:n].clone() for v in self._bank_views]
+            self._where(rods.env_vasc, mask, g.to(rods.env_vasc.dtype))
+            self._where(rods.ins_point, mask, tb.g_point[g])
+            self._where(rods.ins_frame, mask, tb.g_frame[g])
+            self._lay(mask, pid_all[idx], arc_all[idx], rods)
+            self._where(rods.fault, ~mask, 1)  # envs past the last start: frozen
+            laid = [v[:n].clone() for v in rods.views]
+            rods.ctl_t.zero_()
+            rods.ctl_r.zero_()
             for _ in range(self.config.settle_steps):
-                self._physics_step()
-            bad = self._fault[:n].to(torch.bool).unsqueeze(1)
+                step()
+            bad = rods.fault[:n].to(torch.bool).unsqueeze(1)
             faults += int(bad.sum())
-            for view, bank, lv in zip(self._bank_views, self._bank, laid, strict=True):
+            for view, bank, lv in zip(rods.views, self._bank, laid, strict=True):
                 bank[lo:lo + n] = torch.where(bad, lv, view[:n])
         self._fault.zero_()
         self.start_faults = faults

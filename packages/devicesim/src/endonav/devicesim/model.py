@@ -197,6 +197,26 @@ class Model:
             env_insertion_frame=env_slice(self.env_insertion_frame, self.n_envs, lo, hi),
             env_vasculature=self.env_vasculature[lo:hi])
 
+    def with_envs(self, n_envs: int) -> Model:
+        """A Model of ``n_envs`` environments over the same devices and vasculatures (shared,
+        not copied), every environment on this model's first environment's vasculature and
+        insertion: a cheap second model, e.g. to prepare many starts in one batch."""
+        if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
+            raise ValueError(f"Model.with_envs: n_envs = {n_envs!r} must be an int >= 1")
+        n = int(n_envs)
+        walls = Walls()
+        walls.assign(self.walls)
+        with wp.ScopedDevice(self.device):
+            walls.env_vasculature = wp.array(np.full(n, self.env_vasculature[0], np.int32),
+                                             dtype=wp.int32)
+            point = self.env_insertion_point.numpy()[:1]
+            frame = self.env_insertion_frame.numpy()[:1]
+            return dataclasses.replace(
+                self, n_envs=n, walls=walls,
+                env_insertion_point=wp.array(np.repeat(point, n, axis=0), dtype=wp.vec3),
+                env_insertion_frame=wp.array(np.repeat(frame, n, axis=0), dtype=wp.quat),
+                env_vasculature=np.full(n, self.env_vasculature[0], np.int32))
+
     def device_slice(self, d: int) -> slice:
         """Vertex slice of device d inside one environment's block."""
         return slice(self.vertex_offsets[d], self.vertex_offsets[d] + self.devices[d].n_vertices)
