@@ -314,3 +314,13 @@ def test_the_start_bank_does_not_depend_on_how_it_was_settled():
     assert len(banks[0]) == len(banks[1]) == 10  # every per-environment array of State
     for a, b in zip(*banks, strict=True):
         assert a.shape[0] == 6 and torch.equal(a, b)
+
+
+def test_a_patient_without_task_regions_is_refused_by_name():
+    """A vessel segment without the aortic arch (vessel-builder imports it with no task
+    regions) cannot be a navigation patient: the error names it and the missing tasks."""
+    from endonav.vessel_builder.tree import TreeError
+
+    pts = np.stack([np.zeros(61), np.zeros(61), np.arange(61.0)], axis=1)
+    with pytest.raises(TreeError, match=r"patient 'segment' has none of the task regions.*A1"):
+        NavPatient.make("segment", VesselTree.tube(pts, 2.0, name="iliac"))
