@@ -995,8 +995,8 @@ class NavVecEnv(gym.vector.VectorEnv):
             self._lay(mask, pid, arc)
         else:
             self._rods.lay_mask.copy_(mask)
-            b = (srow * bins + kb).clamp(0, len(self._bank_arc.reshape(-1)) - 1)
-            for view, bank in zip(self._bank_views, self._bank, strict=True):
+            b = (srow * bins + kb).clamp(0, self._bank[0].shape[0] - 1)
+            for view, bank in zip(self._rods.views, self._bank, strict=True):
                 view.copy_(torch.where(mask.unsqueeze(1), bank[b], view))
 
     def _lay(self, mask: torch.Tensor, pid: torch.Tensor, arc: torch.Tensor,
@@ -1041,7 +1041,6 @@ class NavVecEnv(gym.vector.VectorEnv):
         u = ((torch.arange(total, device=dev) % bins).to(torch.float64) + 0.5) / bins
         pid_all, arc_all = tb.start_arc(row, u)
         g_all = torch.as_tensor(tb.graph_of, device=dev)[row]
-        self._bank_views = self._rods.views
         rods, step = self._rods, self._physics_step
         batch = min(total, SETTLE_BATCH)
         if self.num_envs < batch:
